@@ -1,0 +1,32 @@
+# Every target sets up .venv on first use: torch==2.13.0 (the CPU build) goes in before the
+# project so that the pin holds, then the project with its train and dev extras.
+VENV ?= .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+
+.PHONY: demo test lint bench data
+
+$(STAMP): pyproject.toml
+	python3 -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet torch==2.13.0
+	$(PY) -m pip install --quiet -e ".[train,dev]"
+	touch $(STAMP)
+
+demo: $(STAMP)
+	$(VENV)/bin/zoo quickstart
+
+test: $(STAMP) lint
+	$(PY) -m pytest
+
+lint: $(STAMP)
+	$(PY) -m ruff check .
+	$(PY) -m ruff format --check .
+
+data: $(STAMP)
+	for recipe in scalar-k1 scalar-k2 scalar-k6 param-k1 param-k2 image-k2; do \
+		$(VENV)/bin/zoo build-data datasets/$$recipe.toml --workers 2 || exit 1; \
+	done
+
+bench: $(STAMP)
+	$(PY) benchmarks/build_data.py

@@ -1,0 +1,5 @@
+r"""Entry point of ``python -m zoo``."""
+
+from zoo.cli import main
+
+main()

@@ -1,0 +1,123 @@
+r"""The ``zoo`` command line: thin glue over the library, one line on stderr for every error.
+
+Exit codes: 0 success, 2 bad input (a recipe, a file, a path, an option), 1 a failure of the work.
+"""
+
+__all__ = ["app", "main", "run"]
+
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+
+from zoo.errors import InputError
+
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    help="Datasets, model families and a torch-free runtime for non-Gaussian error densities.",
+)
+data_app = typer.Typer(no_args_is_help=True, help="Look at built datasets.")
+app.add_typer(data_app, name="data")
+
+console = Console()
+
+DatasetArgument = Annotated[str, typer.Argument(help="A dataset folder or name@version.")]
+RootOption = Annotated[Path, typer.Option("--root", help="Folder holding name/version/.")]
+
+
+def _parse_shard(text: str) -> tuple[int, int]:
+    try:
+        index, count = (int(part) for part in text.split("/"))
+    except ValueError:
+        raise InputError(f"--shard takes I/N with 0 <= I < N, got {text!r}") from None
+    return index, count
+
+
+@app.command("build-data")
+def build_data(
+    recipe: Annotated[Path, typer.Argument(help="Recipe TOML, e.g. datasets/quickstart.toml.")],
+    out: Annotated[Path, typer.Option(help="Root folder of builds.")] = Path("datasets"),
+    workers: Annotated[int, typer.Option(help="Worker processes.")] = 1,
+    shard: Annotated[str, typer.Option(help="Build only shard job I of N (0-based).")] = "0/1",
+    force: Annotated[bool, typer.Option(help="Replace a build from another recipe.")] = False,
+    cards: Annotated[Path, typer.Option(help="Folder for a copy of the card.")] = Path(
+        "cards/datasets"
+    ),
+) -> None:
+    r"""Build versioned HDF5 shards from a recipe (resumes an interrupted build)."""
+    from zoo.data import build_dataset, load_recipe
+
+    result = build_dataset(
+        load_recipe(recipe),
+        root=out,
+        workers=workers,
+        shard=_parse_shard(shard),
+        force=force,
+        cards_dir=cards,
+    )
+    state = "complete" if result.complete else "waiting for other shard jobs"
+    console.print(
+        f"{result.folder}: wrote {result.written} shards, kept {result.skipped}; {state}"
+    )
+
+
+@app.command()
+def verify(dataset: DatasetArgument, root: RootOption = Path("datasets")) -> None:
+    r"""Check every shard of a dataset against the sha256 in its manifest."""
+    from zoo.data import Dataset
+
+    data = Dataset.open(dataset, root=root, verify=False)
+    console.print(f"{data.identifier}: {data.verify()} shards match their checksums")
+
+
+@data_app.command("info")
+def data_info(dataset: DatasetArgument, root: RootOption = Path("datasets")) -> None:
+    r"""Print the manifest summary of a dataset."""
+    from zoo.data import read_manifest, resolve_dataset
+    from zoo.data.info import summary_table
+
+    folder = resolve_dataset(dataset, root)
+    manifest = read_manifest(folder)
+    disk = sum(path.stat().st_size for path in folder.iterdir() if path.is_file())
+    console.print(summary_table(manifest, disk))
+
+
+@app.command()
+def quickstart(
+    out: Annotated[Path, typer.Option(help="Folder that receives datasets/.")] = Path("."),
+    recipe: Annotated[Path, typer.Option(help="The quickstart recipe.")] = Path(
+        "datasets/quickstart.toml"
+    ),
+) -> None:
+    r"""The main job: build the quickstart dataset and summarise it."""
+    from zoo.data import build_dataset, load_recipe, read_manifest
+    from zoo.data.info import summary_table
+
+    result = build_dataset(load_recipe(recipe), root=out / "datasets", workers=2, cards_dir=None)
+    manifest = read_manifest(result.folder)
+    disk = sum(path.stat().st_size for path in result.folder.iterdir() if path.is_file())
+    console.print(summary_table(manifest, disk))
+
+
+def run(argv: list[str]) -> int:
+    r"""Runs the command line on ``argv`` and returns the exit code; errors are one line."""
+    try:
+        app(argv, prog_name="zoo")
+    except SystemExit as stop:  # how the parser reports success, --help and usage errors
+        return stop.code if isinstance(stop.code, int) else int(stop.code is not None)
+    except InputError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    except Exception as error:  # noqa: BLE001 - the contract is one line, never a traceback
+        print(f"error: {type(error).__name__}: {error}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def main() -> None:
+    r"""Console-script entry point."""
+    sys.exit(run(sys.argv[1:]))

@@ -1,0 +1,46 @@
+r"""The human-readable summary of a dataset's manifest that ``zoo data info`` prints."""
+
+__all__ = ["summary_table"]
+
+from typing import Any
+
+from rich.table import Table
+
+
+def summary_table(manifest: dict[str, Any], disk_bytes: int) -> Table:
+    r"""A table of what a dataset holds.
+
+    Arguments:
+        manifest: The dataset's manifest.
+        disk_bytes: Bytes of the dataset folder on disk, shards and metadata together.
+    """
+    table = Table(title=f"{manifest['name']}@{manifest['version']}", show_header=False)
+    table.add_column("field", style="bold")
+    table.add_column("value")
+    lower, upper = manifest["bounds"]["lower"], manifest["bounds"]["upper"]
+    table.add_row("source", manifest["source"])
+    table.add_row("K", str(manifest["K"]))
+    table.add_row("condition shape", str(tuple(manifest["condition_shape"])))
+    if manifest.get("condition_names"):
+        table.add_row("condition names", ", ".join(manifest["condition_names"]))
+    table.add_row(
+        "bounds", ", ".join(f"[{lo:g}, {hi:g}]" for lo, hi in zip(lower, upper, strict=True))
+    )
+    truth = manifest["truth"]
+    table.add_row("ground truth", f"MM-SGED, {truth['modes']} modes" if truth else "none")
+    for split, entry in manifest["splits"].items():
+        table.add_row(
+            split,
+            f"{entry['rows']:,} rows in {len(entry['shards'])} shards, "
+            f"{entry['bytes'] / 2**20:.2f} MiB, "
+            f"{entry['out_of_bounds_fraction']:.3%} out of bounds",
+        )
+    table.add_row("bytes on disk", f"{disk_bytes:,} ({disk_bytes / 2**20:.2f} MiB)")
+    table.add_row("recipe hash", manifest["recipe_hash"])
+    recipe = manifest["recipe"]
+    options = ", ".join(f"{key}={value}" for key, value in recipe["options"].items())
+    table.add_row(
+        "recipe",
+        f"seed={recipe['seed']}, shard_rows={recipe['shard_rows']}, {options}",
+    )
+    return table

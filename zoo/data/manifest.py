@@ -1,0 +1,98 @@
+r"""The manifest: the one file that says what a built dataset holds, written last."""
+
+__all__ = ["MANIFEST", "RECIPE_RECORD", "make_manifest", "read_manifest", "write_json"]
+
+import json
+import os
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+import zoo
+from zoo.data.recipe import SPLITS, Recipe
+from zoo.data.shards import SCHEMA_VERSION, ShardInfo
+from zoo.errors import InputError
+
+if TYPE_CHECKING:
+    from zoo.data.build import ShardJob
+    from zoo.data.sources import RowSource
+
+MANIFEST = "manifest.json"
+RECIPE_RECORD = "recipe.json"
+
+
+def write_json(path: Path, data: dict[str, Any]) -> None:
+    r"""Writes JSON through a temporary file and an atomic rename, so readers never see half."""
+    partial = path.with_name(f"{path.name}.partial-{os.getpid()}")
+    partial.write_text(json.dumps(data, indent=2) + "\n")
+    os.replace(partial, path)
+
+
+def read_manifest(folder: Path) -> dict[str, Any]:
+    r"""Reads ``folder/manifest.json``.
+
+    Raises:
+        InputError: The folder holds no manifest (an unfinished build) or an unreadable one.
+    """
+    path = folder / MANIFEST
+    if not path.exists():
+        if (folder / RECIPE_RECORD).exists():
+            raise InputError(
+                f"dataset in {folder} is unfinished (no {MANIFEST}); re-run zoo build-data"
+            )
+        raise InputError(f"no dataset in {folder}: it holds no {MANIFEST}")
+    try:
+        manifest = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as error:
+        raise InputError(f"cannot read {path}: {error}") from None
+    if manifest.get("schema_version") != SCHEMA_VERSION:
+        raise InputError(
+            f"{path} has schema {manifest.get('schema_version')!r}, not {SCHEMA_VERSION}"
+        )
+    return manifest
+
+
+def make_manifest(
+    recipe: Recipe, source: "RowSource", infos: list[ShardInfo], jobs: list["ShardJob"]
+) -> dict[str, Any]:
+    r"""The manifest of a complete build, with per-split residual statistics.
+
+    It holds no time stamp, so the same recipe gives the same manifest byte for byte.
+    """
+    splits = {}
+    for split in SPLITS:
+        shards = [info for info, job in zip(infos, jobs, strict=True) if job.split == split]
+        rows = sum(info.rows for info in shards)
+        total = np.sum([info.residual_sum for info in shards], axis=0)
+        squares = np.sum([info.residual_sum_squares for info in shards], axis=0)
+        mean = total / rows
+        splits[split] = {
+            "rows": rows,
+            "bytes": sum(info.bytes for info in shards),
+            "out_of_bounds_fraction": sum(info.out_of_bounds for info in shards) / rows,
+            "residual_mean": mean.tolist(),
+            "residual_std": np.sqrt(np.maximum(squares / rows - mean**2, 0.0)).tolist(),
+            "residual_min": np.min([info.residual_min for info in shards], axis=0).tolist(),
+            "residual_max": np.max([info.residual_max for info in shards], axis=0).tolist(),
+            "shards": [info.entry() for info in shards],
+        }
+    lower, upper = source.bounds
+    return {
+        "schema_version": SCHEMA_VERSION,
+        "name": recipe.name,
+        "version": recipe.version,
+        "source": recipe.source,
+        "description": recipe.description,
+        "recipe_hash": recipe.hash,
+        "zoo_version": zoo.__version__,
+        "K": source.K,
+        "condition_shape": list(source.condition_shape),
+        "condition_names": source.condition_names,
+        "bounds": {"lower": lower.tolist(), "upper": upper.tolist()},
+        "truth": None if source.truth_modes is None else {"modes": source.truth_modes},
+        "rows": sum(split["rows"] for split in splits.values()),
+        "bytes": sum(split["bytes"] for split in splits.values()),
+        "splits": splits,
+        "recipe": recipe.normalised(),
+    }
