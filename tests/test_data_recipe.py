@@ -70,3 +70,9 @@ def test_missing_and_unparsable_files(tmp_path):
     broken.write_text('name = "x\n')
     with pytest.raises(InputError, match="does not parse"):
         load_recipe(broken)
+
+
+def test_image_source_defaults_to_ranges_its_pixels_resolve():
+    image = parse_recipe({**VALID, "source": "sged-image"})
+    assert image.options["scale"] == [0.25, 0.8]
+    assert parse_recipe(dict(VALID)).options["scale"] == [0.1, 0.8]

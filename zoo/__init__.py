@@ -1,4 +1,4 @@
-r"""aleatoric-zoo: datasets, model families and a torch-free runtime for conditional error densities.
+r"""aleatoric-zoo: datasets, model families and a torch-free runtime for error densities.
 
 The data path reads as one line: recipe → shards → model → metrics → graphs → runtime. Importing
 :mod:`zoo` loads nothing heavy, so :mod:`zoo.runtime` works where torch is not installed.

@@ -77,13 +77,10 @@ def verify(dataset: DatasetArgument, root: RootOption = Path("datasets")) -> Non
 @data_app.command("info")
 def data_info(dataset: DatasetArgument, root: RootOption = Path("datasets")) -> None:
     r"""Print the manifest summary of a dataset."""
-    from zoo.data import read_manifest, resolve_dataset
+    from zoo.data import resolve_dataset
     from zoo.data.info import summary_table
 
-    folder = resolve_dataset(dataset, root)
-    manifest = read_manifest(folder)
-    disk = sum(path.stat().st_size for path in folder.iterdir() if path.is_file())
-    console.print(summary_table(manifest, disk))
+    console.print(summary_table(resolve_dataset(dataset, root)))
 
 
 @app.command()
@@ -94,13 +91,11 @@ def quickstart(
     ),
 ) -> None:
     r"""The main job: build the quickstart dataset and summarise it."""
-    from zoo.data import build_dataset, load_recipe, read_manifest
+    from zoo.data import build_dataset, load_recipe
     from zoo.data.info import summary_table
 
     result = build_dataset(load_recipe(recipe), root=out / "datasets", workers=2, cards_dir=None)
-    manifest = read_manifest(result.folder)
-    disk = sum(path.stat().st_size for path in result.folder.iterdir() if path.is_file())
-    console.print(summary_table(manifest, disk))
+    console.print(summary_table(result.folder))
 
 
 def run(argv: list[str]) -> int:

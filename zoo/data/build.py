@@ -119,6 +119,10 @@ def build_dataset(
         _check_against_previous(folder, manifest)
         write_json(folder / MANIFEST, manifest)
         write_dataset_card(manifest, folder, cards_dir)
+        # Half-written shards of a build that died; while shards were missing another shard
+        # job might still have been writing one, so they are only removed once all exist.
+        for stale in folder.glob("*.h5.partial-*"):
+            stale.unlink()
     return BuildResult(folder, len(todo), len(mine) - len(todo), complete)
 
 
@@ -137,8 +141,6 @@ def _claim_folder(folder: Path, recipe: Recipe, force: bool) -> None:
             shutil.rmtree(folder)
     try:
         folder.mkdir(parents=True, exist_ok=True)
-        for stale in folder.glob("*.partial-*"):
-            stale.unlink()
         if not record.exists():
             write_json(record, {"recipe_hash": recipe.hash, "recipe": recipe.normalised()})
     except OSError as error:

@@ -121,7 +121,7 @@ class Dataset:
         if name not in SPLITS:
             raise InputError(f"unknown split {name!r}; splits are {', '.join(SPLITS)}")
         entry = self.manifest["splits"][name]
-        return Split([self.folder / shard["file"] for shard in entry["shards"]])
+        return Split([(self.folder / shard["file"], shard["rows"]) for shard in entry["shards"]])
 
 
 class Split:
@@ -131,17 +131,13 @@ class Split:
     split can be handed to data-loader worker processes.
 
     Arguments:
-        files: The split's shard files in order.
+        shards: The split's shard files in order, each with its row count.
     """
 
-    def __init__(self, files: list[Path]) -> None:
-        self.files = files
+    def __init__(self, shards: list[tuple[Path, int]]) -> None:
+        self.files = [file for file, _ in shards]
+        self.offsets = np.cumsum([0, *(rows for _, rows in shards)])
         self._handles: dict[int, list[h5py.File]] = {}
-        sizes = []
-        for file in files:
-            with h5py.File(file, "r") as handle:
-                sizes.append(int(handle.attrs["rows"]))
-        self.offsets = np.cumsum([0, *sizes])
 
     def __len__(self) -> int:
         return int(self.offsets[-1])

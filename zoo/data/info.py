@@ -2,18 +2,21 @@ r"""The human-readable summary of a dataset's manifest that ``zoo data info`` pr
 
 __all__ = ["summary_table"]
 
-from typing import Any
+from pathlib import Path
 
 from rich.table import Table
 
+from zoo.data.manifest import read_manifest
 
-def summary_table(manifest: dict[str, Any], disk_bytes: int) -> Table:
-    r"""A table of what a dataset holds.
 
-    Arguments:
-        manifest: The dataset's manifest.
-        disk_bytes: Bytes of the dataset folder on disk, shards and metadata together.
+def summary_table(folder: Path) -> Table:
+    r"""A table of what the dataset in ``folder`` holds, from its manifest and its files.
+
+    Raises:
+        InputError: The folder holds no finished dataset.
     """
+    manifest = read_manifest(folder)
+    disk_bytes = sum(path.stat().st_size for path in folder.iterdir() if path.is_file())
     table = Table(title=f"{manifest['name']}@{manifest['version']}", show_header=False)
     table.add_column("field", style="bold")
     table.add_column("value")

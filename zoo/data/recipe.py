@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from zoo.errors import InputError
-from zoo.sim import DEFAULT_BOUNDS, SGEDRanges
+from zoo.sim import DEFAULT_BOUNDS, IMAGE_RANGES, SGEDRanges
 
 SIMULATOR_SOURCES = ("sged-scalar", "sged-param", "sged-image")
 SOURCES = (*SIMULATOR_SOURCES, "import")
@@ -225,7 +225,8 @@ def _simulator_options(source: str, table: Any, K: int) -> dict[str, Any]:
             raise InputError(f"simulator field {key!r} must be a [low, high] pair, got {value!r}")
         ranges[key] = tuple(_number(v, f"simulator field {key!r}") for v in value)
     try:
-        options = dataclasses.asdict(SGEDRanges.from_mapping(ranges))
+        base = IMAGE_RANGES if source == "sged-image" else None
+        options = dataclasses.asdict(SGEDRanges.from_mapping(ranges, base=base))
     except ValueError as error:
         raise InputError(str(error)) from None
     options = {key: list(value) for key, value in options.items()}
