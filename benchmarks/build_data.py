@@ -81,7 +81,7 @@ def recipe_for(case, folder: Path, scale: float):
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scale", type=float, default=1.0, help="multiply every row count")
-    parser.add_argument("--repeats", type=int, default=2, help="best of this many runs")
+    parser.add_argument("--repeats", type=int, default=3, help="best of this many runs")
     parser.add_argument("--json", type=Path, default=Path("benchmarks/results/build_data.json"))
     args = parser.parse_args()
 

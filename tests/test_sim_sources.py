@@ -17,6 +17,7 @@ from zoo.sim import (
     generator_size,
     rotation_from_generator,
 )
+from zoo.sim.image import PIXEL_FLOOR
 
 SOURCES = {
     "scalar-1": lambda: ScalarConditioned(1, seed=0),
@@ -208,7 +209,11 @@ def test_image(bounds, size):
     expected = np.exp(density.log_prob(grid[:, :, None]))
     expected = np.moveaxis(expected, -1, 0)
 
-    np.testing.assert_allclose(d.condition, expected, rtol=1e-3, atol=1e-30)
+    # below the floor a pixel is 0; float32 rounding may move a pixel at the floor either way
+    floor = PIXEL_FLOOR * expected.max(axis=(1, 2), keepdims=True)
+    assert np.all(np.abs(d.condition - expected) <= 1e-3 * expected + 1.001 * floor + 1e-30)
+    assert np.all(d.condition[expected > np.maximum(1.001 * floor, 1e-30)] > 0)
+    assert np.all(d.condition[expected < 0.999 * floor] == 0)
 
 
 def test_image_resolves_density():

@@ -20,6 +20,10 @@ r"""The default ranges of :class:`ImageConditioned`: :data:`DEFAULT_RANGES` with
 of at least a pixel (0.25 at 32 pixels over :data:`DEFAULT_BOUNDS`), so that each mode, of width
 :math:`2 s_k` along its principal axes, spans two pixels or more."""
 
+# Pixels below this fraction of their image's peak are set to 0: no model can see them, and the
+# exact zeros make gzip of the images 1.3x faster (denormals compress worst of all).
+PIXEL_FLOOR = 1e-12
+
 # Images rendered at a time: three float32 buffers of 32 images of 32 x 32 pixels (128 KiB
 # each) stay in L2.
 _CHUNK = 32
@@ -32,7 +36,8 @@ class ImageConditioned:
     the float32 image of that density at the pixel centres of :py:`bounds` in both dimensions:
     pixel :math:`(i, j)` holds :math:`f(c_i, c_j)` with
     :math:`c_i = b^- + (i + 1/2)(b^+ - b^-) / N`, so the row index follows the first residual
-    dimension and the column index the second.
+    dimension and the column index the second. Pixels below :data:`PIXEL_FLOOR` times the
+    image's peak hold 0.
 
     References:
         | Deep Modeling of Non-Gaussian Aleatoric Uncertainty (Acharya et al., 2025)
@@ -130,5 +135,7 @@ class ImageConditioned:
                 np.exp(qb, out=qb)
                 np.subtract(log_norm[c, None, None], qb, out=qb)
                 np.exp(qb, out=image[c])
+                tile = image[c]
+                tile[tile < PIXEL_FLOOR * tile.max(axis=(1, 2), keepdims=True)] = 0
 
         return image
