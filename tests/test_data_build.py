@@ -62,6 +62,10 @@ def test_truth_log_prob_is_the_density_of_the_stored_residual(
     density = MMSGED.from_truth(arrays)
     expected = density.log_prob(arrays["residual"].astype(np.float64))
     np.testing.assert_allclose(arrays["log_prob"], expected, rtol=1e-10, atol=1e-10)
+    true_nll = data.manifest["splits"]["test"]["true_nll"]
+    assert true_nll["mean"] == pytest.approx(-arrays["log_prob"].mean(), rel=1e-12)
+    standard_error = arrays["log_prob"].std(ddof=1) / np.sqrt(len(arrays["log_prob"]))
+    assert true_nll["standard_error"] == pytest.approx(standard_error, rel=1e-9)
     # The splits are different draws, not copies of one another.
     assert not np.array_equal(data.split("val").load()["residual"][:10], arrays["residual"][:10])
 

@@ -65,6 +65,7 @@ def test_every_format_becomes_a_split_dataset(tmp_path, log, name):
     built = build_dataset(_recipe(tmp_path, name), root=tmp_path / "out", progress=False)
     data = Dataset.open(built.folder)
     assert not data.has_truth and data.K == 2 and data.condition_shape == (3,)
+    assert data.manifest["splits"]["train"]["true_nll"] is None
     splits = {split: data.split(split).load() for split in ("train", "val", "test")}
     assert [len(s["residual"]) for s in splits.values()] == [700, 200, 100]
     stacked = np.concatenate([s["residual"] for s in splits.values()])

@@ -53,19 +53,23 @@ def dataset_card(manifest: dict[str, Any]) -> str:
         "---",
     ]
     table = [
-        "| split | rows | shards | MiB | out of bounds | residual mean | residual std |",
-        "| --- | ---: | ---: | ---: | ---: | --- | --- |",
+        "| split | rows | shards | MiB | out of bounds | residual mean | residual std "
+        "| true NLL |",
+        "| --- | ---: | ---: | ---: | ---: | --- | --- | --- |",
     ]
     for split, entry in splits.items():
+        nll = entry["true_nll"]
         table.append(
             f"| {split} | {entry['rows']:,} | {len(entry['shards'])} | "
             f"{entry['bytes'] / 2**20:.2f} | {entry['out_of_bounds_fraction']:.4%} | "
-            f"{_vector(entry['residual_mean'])} | {_vector(entry['residual_std'])} |"
+            f"{_vector(entry['residual_mean'])} | {_vector(entry['residual_std'])} | "
+            + (f"{nll['mean']:.3f} ± {nll['standard_error']:.3f} |" if nll else "n/a |")
         )
     truth_text = (
         f"Every row also stores its true density (an MM-SGED of up to {truth['modes']} modes) in "
         "the `truth/` group, with the true log density of its residual, so metrics can be "
-        "computed against the truth."
+        "computed against the truth. The true NLL (mean ± standard error, nats) is the "
+        "perfect reference no model can beat in expectation."
         if truth
         else "There is no ground-truth density: metrics are computed from the residuals alone."
     )

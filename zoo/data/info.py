@@ -30,13 +30,16 @@ def summary_table(folder: Path) -> Table:
         "bounds", ", ".join(f"[{lo:g}, {hi:g}]" for lo, hi in zip(lower, upper, strict=True))
     )
     truth = manifest["truth"]
-    table.add_row("ground truth", f"MM-SGED, {truth['modes']} modes" if truth else "none")
+    modes = truth and truth["modes"]
+    table.add_row("ground truth", f"MM-SGED, {modes} mode{'s' * (modes > 1)}" if truth else "none")
     for split, entry in manifest["splits"].items():
+        nll = entry["true_nll"]
         table.add_row(
             split,
             f"{entry['rows']:,} rows in {len(entry['shards'])} shards, "
             f"{entry['bytes'] / 2**20:.2f} MiB, "
-            f"{entry['out_of_bounds_fraction']:.3%} out of bounds",
+            f"{entry['out_of_bounds_fraction']:.3%} out of bounds"
+            + (f", true NLL {nll['mean']:.3f} ± {nll['standard_error']:.3f}" if nll else ""),
         )
     table.add_row("bytes on disk", f"{disk_bytes:,} ({disk_bytes / 2**20:.2f} MiB)")
     table.add_row("recipe hash", manifest["recipe_hash"])

@@ -75,6 +75,7 @@ def make_manifest(
             "residual_std": np.sqrt(np.maximum(squares / rows - mean**2, 0.0)).tolist(),
             "residual_min": np.min([info.residual_min for info in shards], axis=0).tolist(),
             "residual_max": np.max([info.residual_max for info in shards], axis=0).tolist(),
+            "true_nll": _true_nll(shards, rows),
             "shards": [info.entry() for info in shards],
         }
     lower, upper = source.bounds
@@ -96,3 +97,14 @@ def make_manifest(
         "splits": splits,
         "recipe": recipe.normalised(),
     }
+
+
+def _true_nll(shards: list[ShardInfo], rows: int) -> dict[str, float] | None:
+    r"""Mean and standard error of the true density's NLL: the paper's "perfect reference"."""
+    if shards[0].true_nll_sum is None:
+        return None
+    total = sum(info.true_nll_sum for info in shards)
+    squares = sum(info.true_nll_sum_squares for info in shards)
+    mean = total / rows
+    variance = max(squares / rows - mean**2, 0.0) * rows / max(rows - 1, 1)
+    return {"mean": mean, "standard_error": float(np.sqrt(variance / rows))}

@@ -52,6 +52,8 @@ class ShardInfo:
     residual_min: list[float]
     residual_max: list[float]
     out_of_bounds: int
+    true_nll_sum: float | None
+    true_nll_sum_squares: float | None
 
     def entry(self) -> dict[str, object]:
         r"""The manifest's entry for this shard."""
@@ -94,6 +96,9 @@ def write_shard(
         "residual_max": residual.max(axis=0).astype(np.float64),
         "out_of_bounds": outside,
     }
+    if rows.truth is not None:
+        nll = -rows.truth["log_prob"].astype(np.float64)
+        stats.update(true_nll_sum=nll.sum(), true_nll_sum_squares=np.square(nll).sum())
     chunk_rows = int(np.clip(CHUNK_BYTES // max(rows.condition[:1].nbytes, 1), 1, len(residual)))
     partial = path.with_name(f"{path.name}.partial-{os.getpid()}")
     with h5py.File(partial, "w") as file:
@@ -123,7 +128,13 @@ def read_shard_info(path: Path) -> ShardInfo:
         residual_min=attrs["residual_min"].tolist(),
         residual_max=attrs["residual_max"].tolist(),
         out_of_bounds=int(attrs["out_of_bounds"]),
+        true_nll_sum=_optional_float(attrs.get("true_nll_sum")),
+        true_nll_sum_squares=_optional_float(attrs.get("true_nll_sum_squares")),
     )
+
+
+def _optional_float(value: object) -> float | None:
+    return None if value is None else float(value)
 
 
 def _dataset(group: h5py.Group, name: str, value: np.ndarray, chunk_rows: int) -> None:
