@@ -1,0 +1,36 @@
+r"""The model families and the condition encoders they share.
+
+| family id | class | paper section |
+| --- | --- | --- |
+| ``fixed-gaussian`` | :class:`~zoo.models.fixed_gaussian.FixedGaussian` | TRN benchmark |
+| ``gaussian`` | :class:`~zoo.models.gaussian.Gaussian` | Parametric |
+| ``gmm`` | :class:`~zoo.models.gmm.GaussianMixture` | Parametric GMM |
+| ``discretized`` | :class:`~zoo.models.discretized.Discretized` | Discretized |
+| ``flow`` | :class:`~zoo.models.flow.Flow` | Generative NF |
+"""
+
+__all__ = ["FAMILIES", "DataSpec", "DensityModel", "family_class"]
+
+import importlib
+
+from zoo.models.base import DataSpec, DensityModel
+
+FAMILIES = {
+    "fixed-gaussian": "zoo.models.fixed_gaussian:FixedGaussian",
+    "gaussian": "zoo.models.gaussian:Gaussian",
+    "gmm": "zoo.models.gmm:GaussianMixture",
+    "discretized": "zoo.models.discretized:Discretized",
+    "flow": "zoo.models.flow:Flow",
+}
+
+
+def family_class(family: str) -> type[DensityModel]:
+    r"""The class of a family id, imported on first use.
+
+    Raises:
+        ValueError: An unknown family id.
+    """
+    if family not in FAMILIES:
+        raise ValueError(f"unknown family {family!r}; families: {', '.join(FAMILIES)}")
+    module, name = FAMILIES[family].split(":")
+    return getattr(importlib.import_module(module), name)

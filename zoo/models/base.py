@@ -1,0 +1,143 @@
+r"""What every model family shares: the data it models, raw-unit inputs and the interface.
+
+A family is a :class:`DensityModel`: it takes conditions and residuals in the units the dataset
+stores, standardises them with statistics that are part of the model (so callers never
+normalise), encodes the condition with the shared encoder, and exposes the interface of
+:mod:`torch.distributions`: :meth:`~DensityModel.log_prob` and :meth:`~DensityModel.sample`.
+Sampling is split into :meth:`~DensityModel.noise` and :meth:`~DensityModel.sample_from_noise`
+so that the randomness can be an input of an exported graph.
+"""
+
+__all__ = ["DataSpec", "DensityModel"]
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from zoo.models.encoders import make_encoder
+
+
+@dataclass(frozen=True)
+class DataSpec:
+    r"""The shape of a dataset as a model needs it.
+
+    Arguments:
+        K: Residual dimension.
+        condition_shape: Shape of one condition: ``(F,)`` for a vector, ``(H, W)`` for an image.
+        lower: Lower residual bound per dimension.
+        upper: Upper residual bound per dimension.
+    """
+
+    K: int
+    condition_shape: tuple[int, ...]
+    lower: tuple[float, ...]
+    upper: tuple[float, ...]
+
+    @classmethod
+    def from_manifest(cls, manifest: Mapping[str, Any]) -> "DataSpec":
+        r"""The spec of a built dataset."""
+        bounds = manifest["bounds"]
+        return cls(
+            K=manifest["K"],
+            condition_shape=tuple(manifest["condition_shape"]),
+            lower=tuple(bounds["lower"]),
+            upper=tuple(bounds["upper"]),
+        )
+
+    @property
+    def is_image(self) -> bool:
+        r"""Whether conditions are images (two axes) rather than vectors."""
+        return len(self.condition_shape) == 2
+
+
+class DensityModel(nn.Module):
+    r"""A conditional density :math:`p(\epsilon \mid x)` over :math:`\mathbb{R}^K`.
+
+    Subclasses set :attr:`family`, build their head on ``self.encoder`` (``self.features``
+    wide) and implement :meth:`log_prob`, :meth:`noise` and :meth:`sample_from_noise`.
+
+    Arguments:
+        spec: The dataset's shape.
+        width: Width of the condition encoder's output and hidden layers.
+        depth: Hidden layers of the vector encoder (blocks of the image encoder).
+        encoder: Whether the family encodes the condition at all (the fixed Gaussian does not).
+    """
+
+    family: ClassVar[str]
+
+    def __init__(
+        self, spec: DataSpec, width: int = 128, depth: int = 3, encoder: bool = True
+    ) -> None:
+        super().__init__()
+        self.spec = spec
+        self.K = spec.K
+        self.width, self.depth = width, depth
+        statistic_shape = (1,) if spec.is_image else spec.condition_shape
+        self.register_buffer("condition_mean", torch.zeros(statistic_shape))
+        self.register_buffer("condition_std", torch.ones(statistic_shape))
+        self.register_buffer("residual_mean", torch.zeros(spec.K))
+        self.register_buffer("residual_std", torch.ones(spec.K))
+        self.encoder = make_encoder(spec.condition_shape, width, depth) if encoder else None
+        self.features = width
+
+    def hyperparameters(self) -> dict[str, Any]:
+        r"""The constructor's keyword arguments other than ``spec``, for ``config.json``."""
+        return {"width": self.width, "depth": self.depth}
+
+    def set_normalisation(self, condition: np.ndarray, residual: np.ndarray) -> None:
+        r"""Sets the standardisation statistics from training data (raw units)."""
+        condition = np.asarray(condition, dtype=np.float64)
+        residual = np.asarray(residual, dtype=np.float64)
+        axes = tuple(range(condition.ndim)) if self.spec.is_image else 0
+        mean = np.atleast_1d(condition.mean(axis=axes))
+        std = np.atleast_1d(condition.std(axis=axes))
+        self.condition_mean.copy_(torch.as_tensor(mean, dtype=torch.float32))
+        self.condition_std.copy_(torch.as_tensor(np.where(std > 0, std, 1.0), dtype=torch.float32))
+        std = residual.std(axis=0)
+        self.residual_mean.copy_(torch.as_tensor(residual.mean(axis=0), dtype=torch.float32))
+        self.residual_std.copy_(torch.as_tensor(np.where(std > 0, std, 1.0), dtype=torch.float32))
+
+    def encode(self, x: Tensor) -> Tensor:
+        r"""Standardises raw conditions :math:`(B, *C)` and encodes them to :math:`(B, F)`."""
+        return self.encoder((x - self.condition_mean) / self.condition_std)
+
+    def standardise(self, eps: Tensor) -> Tensor:
+        r"""Raw residuals :math:`(..., K)` to standard units."""
+        return (eps - self.residual_mean) / self.residual_std
+
+    def unstandardise(self, z: Tensor) -> Tensor:
+        r"""Standard units back to raw residuals."""
+        return z * self.residual_std + self.residual_mean
+
+    def log_jacobian(self) -> Tensor:
+        r""":math:`\log |d z / d \epsilon|` of :meth:`standardise`, to add to a standard-unit
+        log density."""
+        return -torch.log(self.residual_std).sum()
+
+    def log_prob(self, x: Tensor, eps: Tensor) -> Tensor:
+        r"""Log density of raw residuals ``eps`` :math:`(B, K)` given conditions
+        ``x`` :math:`(B, *C)`; returns :math:`(B,)`."""
+        raise NotImplementedError
+
+    def noise(
+        self, batch: int, n: int, generator: torch.Generator | None = None
+    ) -> tuple[Tensor, ...]:
+        r"""The random inputs that :meth:`sample_from_noise` turns into ``n`` samples per row."""
+        raise NotImplementedError
+
+    def sample_from_noise(self, x: Tensor, *noise: Tensor) -> Tensor:
+        r"""Deterministic samples :math:`(B, n, K)` from conditions and :meth:`noise`."""
+        raise NotImplementedError
+
+    @torch.no_grad()
+    def sample(self, x: Tensor, n: int, generator: torch.Generator | None = None) -> Tensor:
+        r"""``n`` raw residual samples per condition, :math:`(B, n, K)`."""
+        return self.sample_from_noise(x, *self.noise(len(x), n, generator))
+
+
+LOG_TWO_PI = math.log(2 * math.pi)
