@@ -14,11 +14,12 @@ import numpy as np
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from zoo.data.card import write_dataset_card
-from zoo.data.manifest import MANIFEST, RECIPE_RECORD, make_manifest, write_json
+from zoo.data.manifest import MANIFEST, RECIPE_RECORD, make_manifest
 from zoo.data.recipe import SPLITS, Recipe
 from zoo.data.shards import ShardInfo, read_shard_info, write_shard
 from zoo.data.sources import RowSource, open_source
 from zoo.errors import InputError
+from zoo.files import write_json
 
 
 @dataclass(frozen=True)

@@ -1,9 +1,8 @@
 r"""The manifest: the one file that says what a built dataset holds, written last."""
 
-__all__ = ["MANIFEST", "RECIPE_RECORD", "make_manifest", "read_manifest", "write_json"]
+__all__ = ["MANIFEST", "RECIPE_RECORD", "make_manifest", "read_manifest"]
 
 import json
-import os
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -20,13 +19,6 @@ if TYPE_CHECKING:
 
 MANIFEST = "manifest.json"
 RECIPE_RECORD = "recipe.json"
-
-
-def write_json(path: Path, data: dict[str, Any]) -> None:
-    r"""Writes JSON through a temporary file and an atomic rename, so readers never see half."""
-    partial = path.with_name(f"{path.name}.partial-{os.getpid()}")
-    partial.write_text(json.dumps(data, indent=2) + "\n")
-    os.replace(partial, path)
 
 
 def read_manifest(folder: Path) -> dict[str, Any]:

@@ -17,6 +17,8 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from zoo.files import partial_path
+
 SCHEMA_VERSION = 1
 CHUNK_BYTES = 1 << 18
 # Level 1: on float data it compresses within 2% of level 4 at 1.2-1.4x the speed.
@@ -100,7 +102,7 @@ def write_shard(
         nll = -rows.truth["log_prob"].astype(np.float64)
         stats.update(true_nll_sum=nll.sum(), true_nll_sum_squares=np.square(nll).sum())
     chunk_rows = int(np.clip(CHUNK_BYTES // max(rows.condition[:1].nbytes, 1), 1, len(residual)))
-    partial = path.with_name(f"{path.name}.partial-{os.getpid()}")
+    partial = partial_path(path)
     with h5py.File(partial, "w") as file:
         file.attrs.update({**attrs, "rows": len(residual), "schema_version": SCHEMA_VERSION})
         file.attrs.update(stats)

@@ -69,6 +69,11 @@ class DensityModel(nn.Module):
     """
 
     family: ClassVar[str]
+    trainable: ClassVar[bool] = True
+    r"""Whether the family is fitted by gradient descent (the fixed Gaussian is fit directly)."""
+    bounded: ClassVar[bool] = False
+    r"""Whether the density lives on the residual bounds only: rows outside them are left out of
+    training and score :math:`-\infty`."""
 
     def __init__(
         self, spec: DataSpec, width: int = 128, depth: int = 3, encoder: bool = True

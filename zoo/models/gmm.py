@@ -1,0 +1,180 @@
+r"""Conditional Gaussian mixture with LDL covariances and an optional uniform background."""
+
+__all__ = ["GaussianMixture", "LDLMixture"]
+
+import math
+from typing import Any
+
+import torch
+from scipy.special import ndtri
+from scipy.stats import qmc
+from torch import Tensor, nn
+
+from zoo.models.base import DataSpec, DensityModel
+from zoo.models.ldl import (
+    ldl_covariance,
+    ldl_log_prob,
+    ldl_sample,
+    ldl_scale,
+    log_diagonal,
+    unit_lower,
+)
+
+
+class LDLMixture(DensityModel):
+    r"""A mixture of :math:`N` LDL Gaussians, optionally with a uniform background over the
+    residual bounds :math:`[b^-, b^+]`:
+
+    .. math:: p(\epsilon \mid x) = \sum_{n=1}^N w_n(x) \, \mathcal{N}(\epsilon; \mu_n(x),
+        \Sigma_n(x)) + w_{N+1}(x) \frac{[b^- \le \epsilon \le b^+]}{\prod_k (b^+_k - b^-_k)}
+
+    which integrates to one over :math:`\mathbb{R}^K`. Subclasses provide :meth:`mixture`, the
+    parameters in standard residual units; this class turns them into densities, samples and
+    raw-unit parameters.
+
+    Arguments:
+        spec: The dataset's shape.
+        width: Width of the condition encoder.
+        depth: Depth of the condition encoder.
+        encoder: Whether the family encodes the condition at all.
+        background: Whether to add the uniform background.
+    """
+
+    def __init__(
+        self,
+        spec: DataSpec,
+        width: int = 128,
+        depth: int = 3,
+        encoder: bool = True,
+        background: bool = False,
+    ) -> None:
+        super().__init__(spec, width, depth, encoder)
+        self.background = background
+        if background:
+            self.register_buffer("lower_bound", torch.tensor(spec.lower, dtype=torch.float32))
+            self.register_buffer("upper_bound", torch.tensor(spec.upper, dtype=torch.float32))
+
+    def mixture(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        r"""The log-weights :math:`(B, M)` of the :math:`N` Gaussians then the background, if
+        any, and the Gaussians' means :math:`(B, N, K)`, ``lower_raw`` :math:`(B, N, K(K-1)/2)`
+        and ``log_d`` :math:`(B, N, K)` in standard units."""
+        raise NotImplementedError
+
+    def log_prob(self, x: Tensor, eps: Tensor) -> Tensor:
+        log_weight, mean, lower_raw, log_d = self.mixture(x)
+        N = mean.shape[1]
+        z = self.standardise(eps).unsqueeze(1)
+        terms = log_weight[:, :N] + ldl_log_prob(z, mean, lower_raw, log_d) + self.log_jacobian()
+        if self.background:
+            inside = ((eps >= self.lower_bound) & (eps <= self.upper_bound)).all(-1)
+            # The volume of the very box that decides inside, in the module's precision.
+            log_volume = torch.log(self.upper_bound - self.lower_bound).sum()
+            uniform = torch.where(inside, -log_volume, -math.inf)
+            terms = torch.cat([terms, log_weight[:, N:] + uniform.unsqueeze(-1)], -1)
+        return torch.logsumexp(terms, -1)
+
+    def noise(
+        self, batch: int, n: int, generator: torch.Generator | None = None
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        r"""Uniform ``u`` :math:`(B, n)` choosing the component, standard normal ``z``
+        :math:`(B, n, K)` for a Gaussian draw and uniform ``v`` :math:`(B, n, K)` for a
+        background draw."""
+        like = {"dtype": self.residual_std.dtype, "device": self.residual_std.device}
+        u = torch.rand(batch, n, generator=generator, **like)
+        z = torch.randn(batch, n, self.K, generator=generator, **like)
+        v = torch.rand(batch, n, self.K, generator=generator, **like)
+        return u, z, v
+
+    def sample_from_noise(self, x: Tensor, u: Tensor, z: Tensor, v: Tensor) -> Tensor:
+        log_weight, mean, lower_raw, log_d = self.mixture(x)
+        N, M = mean.shape[1], log_weight.shape[1]
+        cdf = torch.cumsum(torch.exp(log_weight), -1).unsqueeze(1)
+        # Rounding can leave the last cumulative weight just below u.
+        index = (u.unsqueeze(-1) > cdf).sum(-1).clamp(max=M - 1)
+        # A one-hot product picks the chosen Gaussian's parameters: no gather, no masks.
+        chosen = (index.unsqueeze(-1) == torch.arange(N, device=u.device)).to(z.dtype)
+        mean, lower_raw, log_d = (
+            (chosen.unsqueeze(-1) * p.unsqueeze(1)).sum(-2) for p in (mean, lower_raw, log_d)
+        )
+        sample = self.unstandardise(ldl_sample(mean, lower_raw, log_d, z))
+        if self.background:
+            uniform = self.lower_bound + (self.upper_bound - self.lower_bound) * v
+            sample = torch.where(index.unsqueeze(-1) == N, uniform, sample)
+        return sample
+
+    def params(self, x: Tensor) -> dict[str, Tensor]:
+        r"""The mixture in raw units: Gaussian ``weight`` :math:`(B, N)`, ``mean``
+        :math:`(B, N, K)`, ``covariance``, ``lower`` (:math:`L`) :math:`(B, N, K, K)`,
+        ``diagonal`` (:math:`d`) :math:`(B, N, K)` and the ``background`` weight :math:`(B,)`
+        (zeros without a background). The Gaussian weights sum to one minus the background."""
+        log_weight, mean, lower_raw, log_d = self.mixture(x)
+        weight = torch.exp(log_weight)
+        N = mean.shape[1]
+        lower_raw, log_d = ldl_scale(lower_raw, log_d, self.residual_std)
+        return {
+            "weight": weight[:, :N],
+            "mean": self.unstandardise(mean),
+            "covariance": ldl_covariance(lower_raw, log_d),
+            "lower": unit_lower(lower_raw, self.K),
+            "diagonal": torch.exp(log_d),
+            "background": weight[:, N] if self.background else torch.zeros_like(weight[:, 0]),
+        }
+
+
+class GaussianMixture(LDLMixture):
+    r"""A conditional Gaussian mixture density network.
+
+    A linear head on the condition features predicts, for each of the :math:`N` components, the
+    mean, the strictly-lower entries of :math:`L` and :math:`\log D` in standard residual units,
+    and the softmax logits of the :math:`N` weights (plus one with a background):
+    :math:`N (K(K+3)/2 + 1)` outputs. The components' mean biases start at normal quantiles of
+    a Halton sequence, spread over the standardised data, so that they do not start alike and
+    collapse into one.
+
+    References:
+        | Mixture Density Networks (Bishop, 1994)
+        | Deep Modeling of Non-Gaussian Aleatoric Uncertainty (Acharya et al., 2025)
+
+    Arguments:
+        spec: The dataset's shape.
+        width: Width of the condition encoder.
+        depth: Depth of the condition encoder.
+        components: The number of Gaussians :math:`N`.
+        background: Whether to add a predicted uniform background over the residual bounds.
+    """
+
+    family = "gmm"
+
+    def __init__(
+        self,
+        spec: DataSpec,
+        width: int = 128,
+        depth: int = 3,
+        components: int = 5,
+        background: bool = False,
+    ) -> None:
+        if components < 1:
+            raise ValueError(f"a mixture needs at least one component, got {components}")
+        super().__init__(spec, width, depth, background=background)
+        self.components = components
+        self.sizes = (self.K, self.K * (self.K - 1) // 2, self.K)
+        size = components * sum(self.sizes)
+        self.head = nn.Linear(self.features, size + components + background)
+        offsets = ndtri(qmc.Halton(d=self.K, scramble=False).random(components + 1)[1:])
+        with torch.no_grad():
+            bias = self.head.bias[:size].view(components, -1)
+            bias[:, : self.K] = torch.as_tensor(offsets, dtype=bias.dtype)
+
+    def hyperparameters(self) -> dict[str, Any]:
+        return {
+            **super().hyperparameters(),
+            "components": self.components,
+            "background": self.background,
+        }
+
+    def mixture(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        h = self.head(self.encode(x))
+        size = self.components * sum(self.sizes)
+        gaussians = h[:, :size].unflatten(-1, (self.components, sum(self.sizes)))
+        mean, lower_raw, log_d = gaussians.split(self.sizes, -1)
+        return torch.log_softmax(h[:, size:], -1), mean, lower_raw, log_diagonal(log_d)
