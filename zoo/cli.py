@@ -83,6 +83,62 @@ def data_info(dataset: DatasetArgument, root: RootOption = Path("datasets")) -> 
     console.print(summary_table(resolve_dataset(dataset, root)))
 
 
+@app.command("train")
+def train_command(
+    dataset: DatasetArgument,
+    family: Annotated[str, typer.Option(help="fixed-gaussian, gaussian, gmm, discretized, flow.")],
+    out: Annotated[Path | None, typer.Option(help="Run folder [runs/<model-id>].")] = None,
+    max_epochs: Annotated[int, typer.Option(help="Epochs at most.")] = 100,
+    seed: Annotated[int, typer.Option(help="Seed of weights and shuffles.")] = 0,
+    resume: Annotated[bool, typer.Option(help="Continue the run in --out.")] = False,
+    batch_size: Annotated[int, typer.Option(help="Rows per global batch.")] = 512,
+    learning_rate: Annotated[float, typer.Option(help="Peak AdamW learning rate.")] = 1e-3,
+    patience: Annotated[int, typer.Option(help="Early-stopping patience (epochs).")] = 12,
+    width: Annotated[int | None, typer.Option(help="Encoder width.")] = None,
+    depth: Annotated[int | None, typer.Option(help="Encoder depth.")] = None,
+    components: Annotated[int | None, typer.Option(help="gmm: Gaussian components.")] = None,
+    background: Annotated[
+        bool | None, typer.Option(help="gmm, fixed-gaussian: uniform background term.")
+    ] = None,
+    bins: Annotated[
+        int | None, typer.Option(help="discretized, flow: bins per dimension.")
+    ] = None,
+    transforms: Annotated[int | None, typer.Option(help="flow: coupling transforms.")] = None,
+    root: RootOption = Path("datasets"),
+) -> None:
+    r"""Train a model family on a built dataset (torchrun-ready)."""
+    from zoo.train import TrainConfig, train
+
+    options = {
+        "width": width,
+        "depth": depth,
+        "components": components,
+        "background": background,
+        "bins": bins,
+        "transforms": transforms,
+    }
+    result = train(
+        dataset,
+        family,
+        out=out,
+        config=TrainConfig(
+            max_epochs=max_epochs,
+            batch_size=batch_size,
+            learning_rate=learning_rate,
+            patience=patience,
+            seed=seed,
+        ),
+        hyperparameters={k: v for k, v in options.items() if v is not None},
+        resume=resume,
+        root=root,
+    )
+    how = "stopped early" if result.stopped_early else "finished"
+    console.print(
+        f"{result.folder}: {how} after {result.epochs} epochs in {result.seconds:.1f} s, "
+        f"best validation NLL {result.best_val_nll:.4f}"
+    )
+
+
 @app.command()
 def quickstart(
     out: Annotated[Path, typer.Option(help="Folder that receives datasets/.")] = Path("."),

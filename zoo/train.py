@@ -1,0 +1,358 @@
+r"""Maximum-likelihood training of a model family on a built dataset: ``zoo train``.
+
+AdamW with a warm-up + cosine learning-rate schedule, gradient clipping, early stopping on the
+validation NLL, best and last checkpoints, bit-exact ``resume``, a JSONL log, and a guard that
+stops on a non-finite loss and keeps the last good checkpoint. Under ``torchrun`` each process
+takes an equal share of every global batch and gradients are averaged with gloo, so N processes
+compute what one process computes on the same global batch.
+"""
+
+__all__ = ["TrainConfig", "TrainResult", "TrainingDiverged", "learning_rate", "mean_nll", "train"]
+
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+from torch import Tensor
+
+import zoo
+from zoo.checkpoint import (
+    CHECKPOINT_FORMAT,
+    CONFIG,
+    load_config,
+    load_state,
+    save_model,
+    save_state,
+)
+from zoo.data import Dataset
+from zoo.errors import InputError
+from zoo.models import DataSpec, DensityModel, family_class
+
+LOG = "train_log.jsonl"
+EVAL_BATCH = 8192
+
+
+class TrainingDiverged(RuntimeError):
+    r"""The loss became NaN or infinite; the run folder keeps the last good checkpoint."""
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    r"""Settings of the optimisation, stored in ``config.json``.
+
+    Arguments:
+        max_epochs: Epochs at most; the cosine schedule spans them.
+        batch_size: Rows per global batch (shared among processes under torchrun).
+        learning_rate: Peak AdamW learning rate.
+        weight_decay: AdamW weight decay.
+        warmup_epochs: Linear warm-up before the cosine decay.
+        clip_norm: Gradient-norm clipping threshold.
+        patience: Epochs without a better validation NLL before stopping.
+        seed: Seed of the initial weights and of every epoch's shuffle.
+    """
+
+    max_epochs: int = 100
+    batch_size: int = 512
+    learning_rate: float = 1e-3
+    weight_decay: float = 1e-4
+    warmup_epochs: int = 2
+    clip_norm: float = 5.0
+    patience: int = 12
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("max_epochs", "batch_size", "patience"):
+            if getattr(self, name) < 1:
+                raise InputError(f"{name} must be at least 1, got {getattr(self, name)}")
+        if not self.learning_rate > 0:
+            raise InputError(f"learning_rate must be positive, got {self.learning_rate}")
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    r"""Where the run is and how it ended."""
+
+    folder: Path
+    epochs: int
+    best_val_nll: float
+    seconds: float
+    stopped_early: bool
+
+
+def _world() -> tuple[int, int]:
+    r"""This process's rank and the number of processes, starting gloo under torchrun."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group("gloo")
+    return (dist.get_rank(), world) if world > 1 else (0, 1)
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def learning_rate(config: TrainConfig, step: int, steps_per_epoch: int) -> float:
+    r"""Linear warm-up, then cosine decay to 1% of the peak at ``max_epochs``."""
+    warmup = config.warmup_epochs * steps_per_epoch
+    total = config.max_epochs * steps_per_epoch
+    if step < warmup:
+        return config.learning_rate * (step + 1) / warmup
+    progress = min((step - warmup) / max(total - warmup, 1), 1.0)
+    return config.learning_rate * (0.01 + 0.99 * 0.5 * (1 + math.cos(math.pi * progress)))
+
+
+def _inside(residual: np.ndarray, spec: DataSpec) -> np.ndarray:
+    return np.all((residual >= spec.lower) & (residual <= spec.upper), axis=1)
+
+
+def _load_split(data: Dataset, split: str, model: DensityModel) -> tuple[Tensor, Tensor, int]:
+    r"""A split as tensors; a bounded family's rows outside the bounds are left out."""
+    arrays = data.split(split).load()
+    condition, residual = arrays["condition"], arrays["residual"]
+    dropped = 0
+    if model.bounded:
+        keep = _inside(residual, model.spec)
+        dropped = int((~keep).sum())
+        condition, residual = condition[keep], residual[keep]
+    return torch.from_numpy(condition), torch.from_numpy(residual), dropped
+
+
+@torch.no_grad()
+def mean_nll(model: DensityModel, condition: Tensor, residual: Tensor) -> float:
+    r"""Mean NLL of rows; under torchrun each process scores a share and the sums are joined."""
+    rank, world = (dist.get_rank(), dist.get_world_size()) if dist.is_initialized() else (0, 1)
+    was_training = model.training
+    model.eval()
+    total = torch.zeros(2, dtype=torch.float64)
+    for start in range(rank * EVAL_BATCH, len(residual), world * EVAL_BATCH):
+        batch = slice(start, start + EVAL_BATCH)
+        log_prob = model.log_prob(condition[batch], residual[batch])
+        total += torch.stack([-log_prob.double().sum(), torch.tensor(len(log_prob))])
+    if world > 1:
+        dist.all_reduce(total)
+    model.train(was_training)
+    return float(total[0] / total[1])
+
+
+def _run_config(
+    data: Dataset, family: str, model: DensityModel, config: TrainConfig, model_id: str
+) -> dict[str, Any]:
+    spec = dataclasses.asdict(model.spec)
+    return {
+        "format": CHECKPOINT_FORMAT,
+        "model_id": model_id,
+        "family": family,
+        "hyperparameters": model.hyperparameters(),
+        "spec": {k: list(v) if isinstance(v, tuple) else v for k, v in spec.items()},
+        "dataset": {
+            "identifier": data.identifier,
+            "folder": str(data.folder.resolve()),
+            "recipe_hash": data.manifest["recipe_hash"],
+            "manifest_sha256": _sha256(data.folder / "manifest.json"),
+        },
+        "training": dataclasses.asdict(config),
+        "seed": config.seed,
+        "code_version": zoo.__version__,
+    }
+
+
+def train(
+    dataset: str | Path,
+    family: str,
+    out: Path | None = None,
+    config: TrainConfig = TrainConfig(),
+    hyperparameters: dict[str, Any] | None = None,
+    resume: bool = False,
+    root: Path = Path("datasets"),
+    progress: bool = True,
+) -> TrainResult:
+    r"""Trains one family on a built dataset and writes its run folder.
+
+    Arguments:
+        dataset: A dataset folder or ``name@version`` under ``root``.
+        family: A family id of :data:`zoo.models.FAMILIES`.
+        out: Run folder; defaults to ``runs/<family>.<dataset name>``.
+        config: Optimisation settings.
+        hyperparameters: The family's constructor options (``components``, ``bins``, ...).
+        resume: Continue the run in ``out`` from its last state, bit for bit.
+        root: Folder of datasets named by ``name@version``.
+        progress: Show a progress bar.
+
+    Raises:
+        InputError: Unknown family or option, a dataset that cannot be read, a run folder that
+            exists (without ``resume``) or was trained with other settings.
+        TrainingDiverged: The loss became non-finite.
+    """
+    rank, world = _world()
+    data = Dataset.open(dataset, root=root)
+    model_id = f"{family}.{data.manifest['name']}"
+    folder = Path(out) if out is not None else Path("runs") / model_id
+    torch.manual_seed(config.seed)
+    try:
+        model = family_class(family)(
+            DataSpec.from_manifest(data.manifest), **(hyperparameters or {})
+        )
+    except (TypeError, ValueError) as error:
+        raise InputError(f"cannot build family {family!r}: {error}") from None
+    condition, residual, dropped = _load_split(data, "train", model)
+    val_condition, val_residual, _ = _load_split(data, "val", model)
+    model.set_normalisation(condition.numpy(), residual.numpy())
+    run_config = _run_config(data, family, model, config, model_id)
+    run_config["training"]["rows_outside_bounds_dropped"] = dropped
+
+    if resume:
+        previous = load_config(folder)
+        if {k: v for k, v in previous.items() if k != "code_version"} != {
+            k: v for k, v in run_config.items() if k != "code_version"
+        }:
+            raise InputError(f"{folder} was trained with other settings or data; cannot resume")
+    elif (folder / CONFIG).exists():
+        raise InputError(f"{folder} already holds a run; pass --resume or choose another --out")
+    if rank == 0:
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+        except OSError as error:
+            raise InputError(f"cannot write run folder {folder}: {error.strerror}") from None
+
+    start = time.perf_counter()
+    if not model.trainable:
+        model.fit(residual.numpy())
+        val_nll = mean_nll(model, val_condition, val_residual)
+        if rank == 0:
+            save_model(folder, model, run_config)
+            _append_log(folder, {"epoch": 0, "val_nll": val_nll, "seconds": 0.0})
+        return TrainResult(folder, 0, val_nll, time.perf_counter() - start, False)
+
+    optimizer = torch.optim.AdamW(
+        model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay
+    )
+    state = {"epoch": 0, "step": 0, "best_val_nll": math.inf, "stale_epochs": 0, "seconds": 0.0}
+    if resume:
+        state = load_state(folder, model, optimizer)
+    elif rank == 0:
+        (folder / LOG).unlink(missing_ok=True)
+    network = torch.nn.parallel.DistributedDataParallel(model) if world > 1 else model
+
+    bar = Progress(
+        TextColumn(f"[bold]{model_id}"),
+        BarColumn(),
+        TextColumn("epoch {task.completed:.0f}/{task.total:.0f}"),
+        TextColumn("{task.fields[nll]}"),
+        TimeElapsedColumn(),
+        disable=not progress or rank != 0,
+    )
+    with bar:
+        task = bar.add_task("train", total=config.max_epochs, completed=state["epoch"], nll="")
+        while state["epoch"] < config.max_epochs and state["stale_epochs"] < config.patience:
+            epoch_start = time.perf_counter()
+            train_nll = _epoch(
+                network, model, optimizer, condition, residual, config, state, world, rank
+            )
+            val_nll = mean_nll(model, val_condition, val_residual)
+            if not math.isfinite(val_nll):
+                raise TrainingDiverged(
+                    f"validation NLL is {val_nll} after epoch {state['epoch'] + 1}; the last "
+                    f"good checkpoint is kept in {folder}"
+                )
+            state["epoch"] += 1
+            state["seconds"] += time.perf_counter() - epoch_start
+            improved = val_nll < state["best_val_nll"]
+            if improved:
+                state["best_val_nll"], state["stale_epochs"] = val_nll, 0
+            else:
+                state["stale_epochs"] += 1
+            if rank == 0:
+                if improved:
+                    save_model(folder, model, run_config)
+                save_state(folder, model, optimizer, state)
+                _append_log(
+                    folder,
+                    {
+                        "epoch": state["epoch"],
+                        "step": state["step"],
+                        "train_nll": train_nll,
+                        "val_nll": val_nll,
+                        "lr": optimizer.param_groups[0]["lr"],
+                        "seconds": state["seconds"],
+                    },
+                )
+            bar.update(
+                task,
+                completed=state["epoch"],
+                nll=f"train {train_nll:.4f}  val {val_nll:.4f}  best {state['best_val_nll']:.4f}",
+            )
+    return TrainResult(
+        folder,
+        state["epoch"],
+        state["best_val_nll"],
+        state["seconds"],
+        state["stale_epochs"] >= config.patience,
+    )
+
+
+def _epoch(
+    network: torch.nn.Module,
+    model: DensityModel,
+    optimizer: torch.optim.Optimizer,
+    condition: Tensor,
+    residual: Tensor,
+    config: TrainConfig,
+    state: dict[str, Any],
+    world: int,
+    rank: int,
+) -> float:
+    r"""One pass over the shuffled training rows; returns the mean training NLL."""
+    model.train()
+    order = torch.randperm(
+        len(residual),
+        generator=torch.Generator().manual_seed(config.seed * 100_003 + state["epoch"]),
+    )
+    steps = math.ceil(len(residual) / config.batch_size)
+    total, rows = 0.0, 0
+    for index in range(steps):
+        batch = order[index * config.batch_size : (index + 1) * config.batch_size]
+        share = batch[rank::world]
+        for group in optimizer.param_groups:
+            group["lr"] = learning_rate(config, state["step"], steps)
+        if model is network:
+            log_prob = model.log_prob(condition[share], residual[share])
+        else:
+            log_prob = network(condition[share], residual[share])
+        # Summed over this process's share and divided by the global batch, so that averaging
+        # over processes yields exactly the single-process mean.
+        loss = -log_prob.sum() / len(batch) * world
+        finite = torch.tensor(float(torch.isfinite(loss)))
+        if world > 1:
+            dist.all_reduce(finite, op=dist.ReduceOp.MIN)
+        if not finite:
+            raise TrainingDiverged(
+                f"loss is not finite at epoch {state['epoch'] + 1}, step {state['step']}; the "
+                "last good checkpoint is kept in the run folder"
+            )
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), config.clip_norm)
+        optimizer.step()
+        state["step"] += 1
+        total += float(-log_prob.detach().sum())
+        rows += len(share)
+    if world > 1:
+        joined = torch.tensor([total, rows], dtype=torch.float64)
+        dist.all_reduce(joined)
+        total, rows = joined.tolist()
+    return total / rows
+
+
+def _append_log(folder: Path, entry: dict[str, Any]) -> None:
+    with open(folder / LOG, "a") as file:
+        file.write(json.dumps(entry) + "\n")
