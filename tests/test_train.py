@@ -90,15 +90,15 @@ def test_resume_is_bit_exact(quickstart, tmp_path, monkeypatch):
         )
 
 
-def test_existing_run_unknown_family_and_bad_options(quickstart, baseline):
+def test_existing_run_unknown_family_and_bad_options(quickstart, baseline, tmp_path):
     with pytest.raises(InputError, match="already holds a run"):
         train(quickstart, "fixed-gaussian", out=baseline.folder, progress=False)
     with pytest.raises(InputError, match="unknown family 'mdn'"):
         train(quickstart, "mdn", out=baseline.folder / "x", progress=False)
     with pytest.raises(InputError, match="cannot build family 'gaussian'"):
         train(quickstart, "gaussian", hyperparameters={"components": 3}, progress=False)
-    with pytest.raises(InputError, match="holds no state to resume"):
-        train(quickstart, "fixed-gaussian", out=baseline.folder, resume=True, progress=False)
+    with pytest.raises(InputError, match="not a trained run folder"):
+        train(quickstart, "gmm", out=tmp_path / "none", resume=True, progress=False)
 
 
 def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(

@@ -129,6 +129,10 @@ class DensityModel(nn.Module):
         ``x`` :math:`(B, *C)`; returns :math:`(B,)`."""
         raise NotImplementedError
 
+    def forward(self, x: Tensor, eps: Tensor) -> Tensor:
+        r""":meth:`log_prob`, so that wrappers such as DistributedDataParallel can call it."""
+        return self.log_prob(x, eps)
+
     def noise(
         self, batch: int, n: int, generator: torch.Generator | None = None
     ) -> tuple[Tensor, ...]:
