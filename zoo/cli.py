@@ -139,19 +139,50 @@ def train_command(
     )
 
 
+@app.command("eval")
+def eval_command(
+    run: Annotated[Path, typer.Argument(help="A run folder written by zoo train.")],
+    data: Annotated[str | None, typer.Option(help="Dataset [the one trained on].")] = None,
+    split: Annotated[str, typer.Option(help="train, val or test.")] = "test",
+    json: Annotated[Path | None, typer.Option("--json", help="Also write metrics here.")] = None,
+    root: RootOption = Path("datasets"),
+) -> None:
+    r"""Score a trained run: NLL, gap to the true density, Hellinger, calibration, PNGs."""
+    from zoo.evaluate import evaluate_run, metrics_table
+
+    metrics = evaluate_run(run, data=data, split=split, json_path=json, root=root)
+    console.print(metrics_table(metrics))
+    console.print(f"wrote {run / 'metrics.json'}")
+
+
 @app.command()
 def quickstart(
-    out: Annotated[Path, typer.Option(help="Folder that receives datasets/.")] = Path("."),
+    out: Annotated[Path, typer.Option(help="Folder for datasets/ and runs/.")] = Path("."),
     recipe: Annotated[Path, typer.Option(help="The quickstart recipe.")] = Path(
         "datasets/quickstart.toml"
     ),
 ) -> None:
-    r"""The main job: build the quickstart dataset and summarise it."""
+    r"""The main job: build the quickstart data, train a gmm, evaluate it against the truth."""
+    from zoo.checkpoint import CONFIG
     from zoo.data import build_dataset, load_recipe
     from zoo.data.info import summary_table
+    from zoo.evaluate import evaluate_run, metrics_table
+    from zoo.train import TrainConfig, train
 
     result = build_dataset(load_recipe(recipe), root=out / "datasets", workers=2, cards_dir=None)
     console.print(summary_table(result.folder))
+    run = out / "runs" / f"gmm.{result.folder.parent.name}"
+    trained = train(
+        result.folder,
+        "gmm",
+        out=run,
+        config=TrainConfig(max_epochs=60, batch_size=256, learning_rate=3e-3),
+        resume=(run / CONFIG).exists(),
+    )
+    console.print(
+        f"{run}: {trained.epochs} epochs, best validation NLL {trained.best_val_nll:.4f}"
+    )
+    console.print(metrics_table(evaluate_run(run)))
 
 
 def run(argv: list[str]) -> int:

@@ -129,6 +129,14 @@ class DensityModel(nn.Module):
         ``x`` :math:`(B, *C)`; returns :math:`(B,)`."""
         raise NotImplementedError
 
+    def grid_log_prob(self, x: Tensor, eps: Tensor) -> Tensor:
+        r"""Log density of every residual of a grid :math:`(G, K)` under every condition
+        :math:`(C, *C_x)`; returns :math:`(C, G)`. Families override it where the condition's
+        parameters can be computed once and broadcast."""
+        conditions, points = len(x), len(eps)
+        rows = self.log_prob(x.repeat_interleave(points, 0), eps.repeat(conditions, 1))
+        return rows.reshape(conditions, points)
+
     def forward(self, x: Tensor, eps: Tensor) -> Tensor:
         r""":meth:`log_prob`, so that wrappers such as DistributedDataParallel can call it."""
         return self.log_prob(x, eps)

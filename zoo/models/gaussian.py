@@ -50,6 +50,10 @@ class Gaussian(DensityModel):
     def log_prob(self, x: Tensor, eps: Tensor) -> Tensor:
         return ldl_log_prob(self.standardise(eps), *self.gaussian(x)) + self.log_jacobian()
 
+    def grid_log_prob(self, x: Tensor, eps: Tensor) -> Tensor:
+        parameters = (t.unsqueeze(1) for t in self.gaussian(x))
+        return ldl_log_prob(self.standardise(eps), *parameters) + self.log_jacobian()
+
     def noise(self, batch: int, n: int, generator: torch.Generator | None = None) -> tuple[Tensor]:
         r"""Standard normal ``z`` :math:`(B, n, K)`."""
         std = self.residual_std

@@ -61,16 +61,26 @@ class LDLMixture(DensityModel):
         raise NotImplementedError
 
     def log_prob(self, x: Tensor, eps: Tensor) -> Tensor:
-        log_weight, mean, lower_raw, log_d = self.mixture(x)
-        N = mean.shape[1]
-        z = self.standardise(eps).unsqueeze(1)
-        terms = log_weight[:, :N] + ldl_log_prob(z, mean, lower_raw, log_d) + self.log_jacobian()
+        return self._log_density(*self.mixture(x), eps)
+
+    def grid_log_prob(self, x: Tensor, eps: Tensor) -> Tensor:
+        parameters = (t.unsqueeze(1) for t in self.mixture(x))
+        return self._log_density(*parameters, eps)
+
+    def _log_density(
+        self, log_weight: Tensor, mean: Tensor, lower_raw: Tensor, log_d: Tensor, eps: Tensor
+    ) -> Tensor:
+        r"""The mixture density at raw residuals ``eps`` :math:`(..., K)`, broadcasting against
+        the parameters' leading axes."""
+        N = mean.shape[-2]
+        z = self.standardise(eps).unsqueeze(-2)
+        terms = log_weight[..., :N] + ldl_log_prob(z, mean, lower_raw, log_d) + self.log_jacobian()
         if self.background:
             inside = ((eps >= self.lower_bound) & (eps <= self.upper_bound)).all(-1)
             # The volume of the very box that decides inside, in the module's precision.
             log_volume = torch.log(self.upper_bound - self.lower_bound).sum()
             uniform = torch.where(inside, -log_volume, -math.inf)
-            terms = torch.cat([terms, log_weight[:, N:] + uniform.unsqueeze(-1)], -1)
+            terms = torch.cat([terms, log_weight[..., N:] + uniform.unsqueeze(-1)], -1)
         return torch.logsumexp(terms, -1)
 
     def noise(

@@ -1,0 +1,160 @@
+r"""``zoo eval``: a trained run scored on a dataset split, against the true density if known."""
+
+__all__ = [
+    "TRUTH_KEYS",
+    "evaluate_run",
+    "metrics_table",
+    "numpy_grid_log_prob",
+    "numpy_log_prob",
+]
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import torch
+
+from zoo.checkpoint import load_config, load_model
+from zoo.data import Dataset
+from zoo.errors import InputError
+from zoo.files import write_json
+from zoo.metrics import evaluate
+from zoo.models import DensityModel
+
+if TYPE_CHECKING:
+    from rich.table import Table
+
+TRUTH_KEYS = ("weight", "loc", "scale", "skew", "kurtosis", "rotation", "log_prob")
+METRICS = "metrics.json"
+# Rows per forward pass: the discretized family holds every bin's activations for each row.
+ROWS_PER_PASS = 4096
+
+
+def _tensor(array: np.ndarray) -> torch.Tensor:
+    return torch.from_numpy(np.ascontiguousarray(array, dtype=np.float32))
+
+
+def numpy_log_prob(model: DensityModel) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
+    r"""The model's ``log_prob`` as a numpy function, the form :mod:`zoo.metrics` scores."""
+
+    @torch.no_grad()
+    def log_prob(condition: np.ndarray, residual: np.ndarray) -> np.ndarray:
+        parts = [
+            model.log_prob(
+                _tensor(condition[start : start + ROWS_PER_PASS]),
+                _tensor(residual[start : start + ROWS_PER_PASS]),
+            )
+            for start in range(0, len(residual), ROWS_PER_PASS)
+        ]
+        return torch.cat(parts).double().numpy()
+
+    return log_prob
+
+
+def numpy_grid_log_prob(model: DensityModel) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
+    r"""The model's ``grid_log_prob`` as a numpy function: conditions :math:`(C, *C_x)` and
+    shared residuals :math:`(G, K)` to :math:`(C, G)`."""
+
+    @torch.no_grad()
+    def grid_log_prob(condition: np.ndarray, residual: np.ndarray) -> np.ndarray:
+        return model.grid_log_prob(_tensor(condition), _tensor(residual)).double().numpy()
+
+    return grid_log_prob
+
+
+def evaluate_run(
+    run: Path,
+    data: str | Path | None = None,
+    split: str = "test",
+    json_path: Path | None = None,
+    plots: bool = True,
+    root: Path = Path("datasets"),
+) -> dict[str, Any]:
+    r"""Scores a run folder on a split and writes ``metrics.json`` (and PNGs) into it.
+
+    Arguments:
+        run: A folder written by ``zoo train``.
+        data: The dataset to score on; defaults to the one the run was trained on.
+        split: ``train``, ``val`` or ``test``.
+        json_path: Another place to write the metrics to.
+        plots: Write ``calibration.png`` and ``densities.png`` (K ≤ 2).
+        root: Folder of datasets named by ``name@version``.
+
+    Raises:
+        InputError: The run or dataset cannot be read, or they disagree in shape.
+    """
+    run = Path(run)
+    config = load_config(run)
+    model = load_model(run)
+    dataset = Dataset.open(data if data is not None else config["dataset"]["folder"], root=root)
+    if dataset.K != model.K or dataset.condition_shape != model.spec.condition_shape:
+        raise InputError(
+            f"{dataset.identifier} has K = {dataset.K} and conditions {dataset.condition_shape}, "
+            f"but {run} models K = {model.K} and conditions {model.spec.condition_shape}"
+        )
+    arrays = dataset.split(split).load(truth=dataset.has_truth)
+    truth = {key: arrays[key] for key in TRUTH_KEYS} if dataset.has_truth else None
+    log_prob, grid_fn = numpy_log_prob(model), numpy_grid_log_prob(model)
+    metrics = evaluate(
+        log_prob,
+        arrays["condition"],
+        arrays["residual"],
+        dataset.bounds,
+        truth=truth,
+        grid_fn=grid_fn,
+    )
+    metrics = {
+        "model_id": config["model_id"],
+        "family": config["family"],
+        "dataset": dataset.identifier,
+        "split": split,
+        **metrics,
+    }
+    write_json(run / METRICS, metrics)
+    if json_path is not None:
+        write_json(Path(json_path), metrics)
+    if plots and model.K <= 2:
+        from zoo.plots import plot_calibration, plot_densities
+
+        if metrics.get("calibration"):
+            plot_calibration(metrics["calibration"], run / "calibration.png")
+        plot_densities(
+            log_prob,
+            arrays["condition"],
+            dataset.bounds,
+            run / "densities.png",
+            truth=truth,
+            grid_fn=grid_fn,
+        )
+    return metrics
+
+
+def metrics_table(metrics: dict[str, Any]) -> "Table":
+    r"""The printed summary of :func:`evaluate_run`'s metrics."""
+    from rich.table import Table
+
+    nll = metrics["nll"]
+    table = Table(title=f"{metrics['model_id']} on {metrics['dataset']} ({metrics['split']})")
+    table.add_column("metric", style="bold")
+    table.add_column("value", justify="right")
+
+    def row(name: str, value: float | None, error: float | None = None) -> None:
+        if value is not None:
+            table.add_row(name, f"{value:.4f}" + (f" ± {error:.4f}" if error is not None else ""))
+
+    if nll["out_of_bounds_fraction"] > 0:
+        row("NLL (in-bounds rows, nats)", nll["nll_finite"], nll["nll_finite_se"])
+        table.add_row("out-of-bounds rows (log p = -inf)", f"{nll['out_of_bounds_fraction']:.4%}")
+    else:
+        row("NLL (nats)", nll["nll"], nll["nll_se"])
+    row("true-density NLL", nll.get("true_nll_finite"), nll.get("true_nll_finite_se"))
+    row("paired gap NLL - true", nll.get("gap"), nll.get("gap_se"))
+    if metrics.get("hellinger"):
+        row("Hellinger to the truth", metrics["hellinger"]["mean"], metrics["hellinger"]["se"])
+    if metrics.get("marginal_hellinger"):
+        row("marginal Hellinger", metrics["marginal_hellinger"]["value"])
+    if metrics.get("calibration"):
+        row("calibration error (ECE)", metrics["calibration"]["ece"])
+    table.add_row("rows", f"{nll['rows']:,}")
+    return table

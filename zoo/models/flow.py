@@ -1,0 +1,221 @@
+r"""Generative family: a conditional normalising flow from a standard normal to the residuals."""
+
+__all__ = [
+    "AffineCoupling",
+    "ConditionalAffine",
+    "Flow",
+    "coupling_mask",
+]
+
+from typing import Any, ClassVar
+
+import torch
+from torch import Tensor, nn
+
+from zoo.models.base import LOG_TWO_PI, DataSpec, DensityModel
+from zoo.models.spline import ConditionalSpline
+
+# Log-scale bounds: one coupling rescales by at most e^3 (several compose); the location-scale
+# layer by at most e^5 around the dataset's standard deviation, ample for heteroscedasticity.
+COUPLING_BOUND = 3.0
+AFFINE_BOUND = 5.0
+# Half-width of the splines' interval in latent units: a standard normal leaves it with
+# probability 6e-7, so the identity tails carry only the extreme tails.
+SPLINE_BOUND = 5.0
+
+
+def _soft_clamp(raw: Tensor, bound: float) -> Tensor:
+    return bound * torch.tanh(raw / bound)
+
+
+def coupling_mask(K: int, index: int) -> Tensor:
+    r"""The float mask of coupling ``index`` of a stack over :math:`K \geq 2` dimensions: one
+    on the dimensions it keeps, zero on those it transforms.
+
+    Coupling :math:`i` splits the dimensions by bit :math:`\lfloor i / 2 \rfloor \bmod
+    \lceil \log_2 K \rceil` of their index, keeping the zeros when :math:`i` is even and the
+    ones when it is odd. Every pair of dimensions differs in some bit, so
+    :math:`2 \lceil \log_2 K \rceil` couplings condition each dimension on every other, and
+    each consecutive pair transforms every dimension once.
+    """
+    bit = index // 2 % max(1, (K - 1).bit_length())
+    return torch.tensor([float((k >> bit) & 1 == index % 2) for k in range(K)])
+
+
+class ConditionalAffine(nn.Module):
+    r"""An element-wise :math:`y = \mu(h) + \exp(s(h)) \, z` with :math:`|s| < 5`, so that the
+    flow models a heteroscedastic location and scale directly; it starts as the identity.
+
+    Arguments:
+        features: The width of the encoded condition :math:`h`.
+        K: The number of dimensions.
+    """
+
+    def __init__(self, features: int, K: int) -> None:
+        super().__init__()
+        self.head = nn.Linear(features, 2 * K)
+        nn.init.zeros_(self.head.weight)
+        nn.init.zeros_(self.head.bias)
+
+    def _shift_log_scale(self, h: Tensor) -> tuple[Tensor, Tensor]:
+        shift, raw = self.head(h).chunk(2, dim=-1)
+        return shift, _soft_clamp(raw, AFFINE_BOUND)
+
+    def forward(self, z: Tensor, h: Tensor) -> Tensor:
+        r"""Maps :math:`z` :math:`(*, K)` towards the data given features ``h``
+        (broadcastable)."""
+        shift, log_scale = self._shift_log_scale(h)
+        return shift + torch.exp(log_scale) * z
+
+    def inverse(self, y: Tensor, h: Tensor) -> tuple[Tensor, Tensor]:
+        r"""Maps :math:`y` towards the latent; returns it and :math:`\log |\det dz / dy|`."""
+        shift, log_scale = self._shift_log_scale(h)
+        return (y - shift) * torch.exp(-log_scale), -log_scale.sum(dim=-1)
+
+
+class AffineCoupling(nn.Module):
+    r"""A conditional affine coupling: the dimensions where the mask is one pass unchanged,
+    the others are scaled by :math:`\exp(s)`, :math:`|s| < 3`, and shifted, where :math:`s`
+    and the shift are an MLP of the kept dimensions and the encoded condition.
+
+    The split is a multiplication by the float mask (no indexing), and the MLP's last layer
+    starts at zero, so the coupling starts as the identity.
+
+    Arguments:
+        mask: The mask, with shape :math:`(K,)`; see :func:`coupling_mask`.
+        features: The width of the encoded condition.
+        hidden: The width of the MLP's two hidden layers.
+
+    References:
+        | Density estimation using Real NVP (Dinh et al., 2017)
+        | https://arxiv.org/abs/1605.08803
+    """
+
+    def __init__(self, mask: Tensor, features: int, hidden: int) -> None:
+        super().__init__()
+        K = mask.numel()
+        self.register_buffer("mask", mask, persistent=False)
+        # The MLP's first layer on [mask * y, h], split so that h broadcasts over samples.
+        self.value = nn.Linear(K, hidden)
+        self.condition = nn.Linear(features, hidden, bias=False)
+        self.hyper = nn.Sequential(
+            nn.SiLU(), nn.Linear(hidden, hidden), nn.SiLU(), nn.Linear(hidden, 2 * K)
+        )
+        nn.init.zeros_(self.hyper[-1].weight)
+        nn.init.zeros_(self.hyper[-1].bias)
+
+    def _shift_log_scale(self, y: Tensor, h: Tensor) -> tuple[Tensor, Tensor]:
+        shift, raw = self.hyper(self.value(self.mask * y) + self.condition(h)).chunk(2, dim=-1)
+        free = 1 - self.mask
+        return free * shift, free * _soft_clamp(raw, COUPLING_BOUND)
+
+    def forward(self, z: Tensor, h: Tensor) -> Tensor:
+        r"""Maps :math:`z` :math:`(*, K)` towards the data given features ``h``
+        (broadcastable)."""
+        shift, log_scale = self._shift_log_scale(z, h)
+        return z * torch.exp(log_scale) + shift
+
+    def inverse(self, y: Tensor, h: Tensor) -> tuple[Tensor, Tensor]:
+        r"""Maps :math:`y` towards the latent; returns it and :math:`\log |\det dz / dy|`."""
+        shift, log_scale = self._shift_log_scale(y, h)
+        return (y - shift) * torch.exp(-log_scale), -log_scale.sum(dim=-1)
+
+
+class Flow(DensityModel):
+    r"""A conditional normalising flow on standardised residuals with a standard normal base.
+
+    Sampling maps :math:`z \sim \mathcal{N}(0, I)` through ``transforms`` layers and then a
+    :class:`ConditionalAffine`, all conditioned on the encoded condition :math:`h`:
+
+    * :math:`K \geq 2`: :class:`AffineCoupling` layers with the masks of
+      :func:`coupling_mask` (conditional RealNVP);
+    * :math:`K = 1`: a coupling has nothing to split, and stacked affine layers collapse to a
+      conditional Gaussian, so the layers are element-wise :class:`ConditionalSpline` on
+      :math:`[-5, 5]` with identity tails.
+
+    Every layer starts as the identity, so the untrained flow is the standard normal in
+    standard units. The log density is
+    :math:`\log \mathcal{N}(z; 0, I) + \log |\det dz / d\epsilon|`.
+
+    Arguments:
+        spec: The dataset's shape.
+        width: Width of the condition encoder.
+        depth: Depth of the condition encoder.
+        transforms: The number of couplings (:math:`K \geq 2`) or splines (:math:`K = 1`).
+        hidden: The hidden width of each coupling's MLP (:math:`K \geq 2`).
+        bins: The number of bins of each spline (:math:`K = 1`).
+
+    References:
+        | Deep Modeling of Non-Gaussian Aleatoric Uncertainty (Acharya et al., 2025)
+
+        | Density estimation using Real NVP (Dinh et al., 2017)
+        | https://arxiv.org/abs/1605.08803
+
+        | Neural Spline Flows (Durkan et al., 2019)
+        | https://arxiv.org/abs/1906.04032
+    """
+
+    family = "flow"
+    trainable: ClassVar[bool] = True
+
+    def __init__(
+        self,
+        spec: DataSpec,
+        width: int = 128,
+        depth: int = 3,
+        transforms: int = 6,
+        hidden: int = 128,
+        bins: int = 16,
+    ) -> None:
+        super().__init__(spec, width, depth)
+        self.transforms, self.hidden, self.bins = transforms, hidden, bins
+        layers: list[nn.Module]
+        if self.K == 1:
+            layers = [
+                ConditionalSpline(self.features, 1, bins, SPLINE_BOUND) for _ in range(transforms)
+            ]
+        else:
+            layers = [
+                AffineCoupling(coupling_mask(self.K, index), self.features, hidden)
+                for index in range(transforms)
+            ]
+        self.layers = nn.ModuleList([*layers, ConditionalAffine(self.features, self.K)])
+
+    def hyperparameters(self) -> dict[str, Any]:
+        return {
+            **super().hyperparameters(),
+            "transforms": self.transforms,
+            "hidden": self.hidden,
+            "bins": self.bins,
+        }
+
+    def latent(self, x: Tensor, eps: Tensor) -> tuple[Tensor, Tensor]:
+        r"""The latent :math:`z` :math:`(B, K)` of raw residuals ``eps`` :math:`(B, K)` given
+        conditions ``x`` and :math:`\log |\det dz / d\epsilon|` :math:`(B,)`."""
+        h = self.encode(x)
+        z, log_det = self.standardise(eps), self.log_jacobian()
+        for layer in reversed(self.layers):
+            z, step = layer.inverse(z, h)
+            log_det = log_det + step
+        return z, log_det
+
+    def log_prob(self, x: Tensor, eps: Tensor) -> Tensor:
+        z, log_det = self.latent(x, eps)
+        return log_det - 0.5 * (z**2).sum(dim=-1) - 0.5 * self.K * LOG_TWO_PI
+
+    def noise(self, batch: int, n: int, generator: torch.Generator | None = None) -> tuple[Tensor]:
+        r"""Standard normal latents :math:`(B, n, K)`."""
+        like = self.residual_mean
+        z = torch.randn(
+            (batch, n, self.K), generator=generator, device=like.device, dtype=like.dtype
+        )
+        return (z,)
+
+    def sample_from_noise(self, x: Tensor, z: Tensor) -> Tensor:
+        r"""Raw residuals :math:`(B, n, K)` from conditions :math:`(B, *C)` and latents
+        :math:`(B, n, K)`."""
+        # (B, 1, F) features broadcast over each row's n samples in every layer.
+        h = self.encode(x).unsqueeze(1)
+        for layer in self.layers:
+            z = layer(z, h)
+        return self.unstandardise(z)
