@@ -12,7 +12,6 @@ from typing import Any
 import numpy as np
 
 from zoo.metrics import (
-    MAX_ROWS,
     Grid,
     GridLogProbFn,
     LogProbFn,
@@ -20,6 +19,7 @@ from zoo.metrics import (
     grid_true_log_prob,
     hellinger,
 )
+from zoo.metrics.grid import MAX_ROWS
 
 # Bins per dimension of a density figure: fine enough for smooth curves and images, cheap for a
 # few rows.
