@@ -181,3 +181,26 @@ def test_two_gloo_processes_match_one(quickstart, tmp_path):
     first, second = (load_model(tmp_path / n).state_dict() for n in ("one", "two"))
     for key in first:
         torch.testing.assert_close(first[key], second[key], atol=1e-5, rtol=1e-4)
+
+
+def test_safetensors_header_lengths_are_not_mistaken_for_pickles(tmp_path):
+    from zoo.checkpoint import CHECKPOINT_FORMAT, _load_tensors
+
+    # The first byte of a safetensors file is the low byte of its header length: 0x80 ('\x80',
+    # pickle's PROTO opcode) and 0x50 0x4B ('PK', a zip) occur for some header sizes.
+    path = tmp_path / "weights.safetensors"
+    found = set()
+    for pad in range(600):
+        save_file(
+            {"weight": torch.ones(2)},
+            str(path),
+            metadata={"format": CHECKPOINT_FORMAT, "p": "x" * pad},
+        )
+        head = path.read_bytes()[:2]
+        if head[:1] == b"\x80" or head == b"PK":
+            found.add(head[:1])
+            assert _load_tensors(path)["weight"].tolist() == [1.0, 1.0]
+    assert b"\x80" in found
+    torch.save({"weight": torch.ones(2)}, path, _use_new_zipfile_serialization=False)
+    with pytest.raises(InputError, match="pickle"):
+        _load_tensors(path)

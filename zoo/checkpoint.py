@@ -50,11 +50,15 @@ def _load_tensors(path: Path) -> dict[str, torch.Tensor]:
     if not path.exists():
         raise InputError(f"{path} does not exist: not a trained run folder")
     with open(path, "rb") as file:
-        head = file.read(2)
-    if head[:1] == b"\x80" or head == b"PK":
-        raise InputError(
-            f"{path} is a pickle (torch.save) file; pickled checkpoints are never loaded"
-        )
+        head = file.read(9)
+    # safetensors: an 8-byte header length, then the JSON header; torch.save writes a zip
+    # archive (or, before 1.6, a bare pickle starting with the PROTO opcode 0x80).
+    if head[8:9] != b"{":
+        if head.startswith(b"PK\x03\x04") or head[:1] == b"\x80":
+            raise InputError(
+                f"{path} is a pickle (torch.save) file; pickled checkpoints are never loaded"
+            )
+        raise InputError(f"{path} is corrupt or not a safetensors file")
     try:
         with safe_open(str(path), "pt") as file:
             metadata = file.metadata() or {}
