@@ -131,11 +131,9 @@ class DensityModel(nn.Module):
 
     def grid_log_prob(self, x: Tensor, eps: Tensor) -> Tensor:
         r"""Log density of every residual of a grid :math:`(G, K)` under every condition
-        :math:`(C, *C_x)`; returns :math:`(C, G)`. Families override it where the condition's
-        parameters can be computed once and broadcast."""
-        conditions, points = len(x), len(eps)
-        rows = self.log_prob(x.repeat_interleave(points, 0), eps.repeat(conditions, 1))
-        return rows.reshape(conditions, points)
+        :math:`(C, *C_x)`; returns :math:`(C, G)`. Each condition is encoded once, which is what
+        makes grid metrics affordable with an image encoder."""
+        raise NotImplementedError
 
     def forward(self, x: Tensor, eps: Tensor) -> Tensor:
         r""":meth:`log_prob`, so that wrappers such as DistributedDataParallel can call it."""

@@ -192,16 +192,26 @@ class Flow(DensityModel):
     def latent(self, x: Tensor, eps: Tensor) -> tuple[Tensor, Tensor]:
         r"""The latent :math:`z` :math:`(B, K)` of raw residuals ``eps`` :math:`(B, K)` given
         conditions ``x`` and :math:`\log |\det dz / d\epsilon|` :math:`(B,)`."""
-        h = self.encode(x)
-        z, log_det = self.standardise(eps), self.log_jacobian()
+        return self._latent(self.encode(x), self.standardise(eps))
+
+    def _latent(self, h: Tensor, z: Tensor) -> tuple[Tensor, Tensor]:
+        log_det = self.log_jacobian()
         for layer in reversed(self.layers):
             z, step = layer.inverse(z, h)
             log_det = log_det + step
         return z, log_det
 
-    def log_prob(self, x: Tensor, eps: Tensor) -> Tensor:
-        z, log_det = self.latent(x, eps)
+    def _base_log_prob(self, z: Tensor, log_det: Tensor) -> Tensor:
         return log_det - 0.5 * (z**2).sum(dim=-1) - 0.5 * self.K * LOG_TWO_PI
+
+    def log_prob(self, x: Tensor, eps: Tensor) -> Tensor:
+        return self._base_log_prob(*self.latent(x, eps))
+
+    def grid_log_prob(self, x: Tensor, eps: Tensor) -> Tensor:
+        # (C, 1, F) features broadcast over the G shared residuals, as in sampling.
+        h = self.encode(x).unsqueeze(1)
+        z = self.standardise(eps).expand(len(x), *eps.shape)
+        return self._base_log_prob(*self._latent(h, z))
 
     def noise(self, batch: int, n: int, generator: torch.Generator | None = None) -> tuple[Tensor]:
         r"""Standard normal latents :math:`(B, n, K)`."""
