@@ -95,11 +95,13 @@ def print_table(results: list[dict]) -> None:
             table.add_row(row["dataset"], row["family"], "diverged", "", "", "", "")
             continue
         nll, hellinger = metrics["nll"], metrics.get("hellinger")
+        # A bounded family's NLL is over its in-bounds rows (the others have no -inf rows).
+        mean, error = nll["nll_finite"], nll["nll_finite_se"]
         table.add_row(
             row["dataset"],
             row["family"],
-            f"{nll['mean']:.4f} ± {nll['standard_error']:.4f}",
-            f"{nll['gap']:.4f} ± {nll['gap_standard_error']:.4f}" if "gap" in nll else "n/a",
+            f"{mean:.4f} ± {error:.4f}",
+            f"{nll['gap']:.4f} ± {nll['gap_se']:.4f}" if nll.get("gap") is not None else "n/a",
             f"{hellinger['mean']:.4f}" if hellinger else "n/a",
             f"{row['train_seconds'] / 60:.1f} min ({row['epochs']} ep)",
             f"{row['diverged_seeds']}",
