@@ -7,6 +7,7 @@ A run folder holds the best model (``model.safetensors``), the state to resume f
 
 __all__ = [
     "CHECKPOINT_FORMAT",
+    "build_model",
     "load_config",
     "load_model",
     "load_state",

@@ -10,7 +10,6 @@ compute what one process computes on the same global batch.
 __all__ = ["TrainConfig", "TrainResult", "TrainingDiverged", "learning_rate", "mean_nll", "train"]
 
 import dataclasses
-import hashlib
 import json
 import math
 import os
@@ -35,6 +34,7 @@ from zoo.checkpoint import (
     save_state,
 )
 from zoo.data import Dataset
+from zoo.data.shards import sha256_file
 from zoo.errors import InputError
 from zoo.models import DataSpec, DensityModel, family_class
 
@@ -97,10 +97,6 @@ def _world() -> tuple[int, int]:
     return (dist.get_rank(), world) if world > 1 else (0, 1)
 
 
-def _sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
-
-
 def learning_rate(config: TrainConfig, step: int, steps_per_epoch: int) -> float:
     r"""Linear warm-up, then cosine decay to 1% of the peak at ``max_epochs``."""
     warmup = config.warmup_epochs * steps_per_epoch
@@ -158,7 +154,7 @@ def _run_config(
             "identifier": data.identifier,
             "folder": str(data.folder.resolve()),
             "recipe_hash": data.manifest["recipe_hash"],
-            "manifest_sha256": _sha256(data.folder / "manifest.json"),
+            "manifest_sha256": sha256_file(data.folder / "manifest.json"),
         },
         "training": dataclasses.asdict(config),
         "seed": config.seed,
