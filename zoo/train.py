@@ -320,10 +320,8 @@ def _epoch(
         share = batch[rank::world]
         for group in optimizer.param_groups:
             group["lr"] = learning_rate(config, state["step"], steps)
-        if model is network:
-            log_prob = model.log_prob(condition[share], residual[share])
-        else:
-            log_prob = network(condition[share], residual[share])
+        # The model's forward is its log_prob, so the wrapper and the bare model are called alike.
+        log_prob = network(condition[share], residual[share])
         # Summed over this process's share and divided by the global batch, so that averaging
         # over processes yields exactly the single-process mean.
         loss = -log_prob.sum() / len(batch) * world
