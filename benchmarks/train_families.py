@@ -1,22 +1,27 @@
 """Every family trained and evaluated on Table I datasets: NLL, gap to the truth, Hellinger, time.
 
 Builds each dataset from its committed recipe if it is not built yet, trains every family with
-`zoo.train.train`, scores it with `zoo.evaluate.evaluate_run` on the test split, prints a
-table and writes benchmarks/results/train_families.json. With --seeds N every family is also
-trained with seeds 1..N-1 to count runs whose loss became non-finite.
+`zoo.train.train` and the settings of SETTINGS below, scores it with `zoo.evaluate.evaluate_run`
+on the test split, prints a table and writes benchmarks/results/train_families.json. Each
+training runs in its own process on one thread; `--jobs 2` runs two at once, one per core, so a
+reported time is what one core takes. With --seeds N every family is also trained with seeds
+1..N-1, with the same settings, to count runs whose loss became non-finite.
 
     python benchmarks/train_families.py [--datasets scalar-k1 scalar-k2] [--families gmm flow]
 """
 
 import argparse
 import json
+import multiprocessing
 import os
 import platform
 import time
 from pathlib import Path
+from typing import Any
 
 import torch
 from rich.console import Console
+from rich.progress import Progress
 from rich.table import Table
 
 from zoo.data import build_dataset, load_recipe
@@ -26,51 +31,122 @@ from zoo.train import TrainConfig, TrainingDiverged, train
 
 RECIPES = Path(__file__).parent.parent / "datasets"
 
+# (family, K) -> (optimisation settings, family hyper-parameters). The epochs are what fits the
+# 15-minute budget on one core; the discretized decoder at K = 2 costs about 30 s an epoch.
+SETTINGS: dict[tuple[str, int], tuple[dict[str, Any], dict[str, Any]]] = {
+    ("fixed-gaussian", 1): ({}, {}),
+    ("fixed-gaussian", 2): ({}, {}),
+    ("gaussian", 1): ({"max_epochs": 200}, {}),
+    ("gaussian", 2): ({"max_epochs": 200}, {}),
+    ("gmm", 1): ({"max_epochs": 400}, {"components": 16}),
+    ("gmm", 2): ({"max_epochs": 400}, {"components": 16}),
+    ("discretized", 1): ({"max_epochs": 100}, {}),
+    ("discretized", 2): ({"max_epochs": 30, "patience": 5}, {}),
+    ("flow", 1): ({"max_epochs": 150}, {}),
+    ("flow", 2): ({"max_epochs": 150}, {}),
+}
+
 
 def dataset_folder(name: str, root: Path) -> Path:
     recipe = load_recipe(RECIPES / f"{name}.toml")
     return build_dataset(recipe, root=root, workers=2, progress=False, cards_dir=None).folder
 
 
+def run_one(task: dict[str, Any]) -> dict[str, Any]:
+    r"""Trains (and for seed 0 evaluates) one family in a worker process on one thread."""
+    torch.set_num_threads(1)
+    overrides, hyperparameters = SETTINGS[(task["family"], task["K"])]
+    config = TrainConfig(**{**overrides, "seed": task["seed"]})
+    run = Path(task["runs"]) / f"{task['family']}.{task['dataset']}.seed{task['seed']}"
+    start = time.perf_counter()
+    try:
+        result = train(
+            task["folder"],
+            task["family"],
+            out=run,
+            config=config,
+            hyperparameters=hyperparameters,
+            progress=False,
+        )
+    except TrainingDiverged:
+        return {**task, "diverged": True}
+    seconds = time.perf_counter() - start
+    metrics = evaluate_run(run, plots=True) if task["seed"] == 0 else None
+    return {
+        **task,
+        "diverged": False,
+        "train_seconds": seconds,
+        "epochs": result.epochs,
+        "settings": {"training": overrides, "hyperparameters": hyperparameters},
+        "metrics": metrics,
+    }
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--datasets", nargs="+", default=["scalar-k1", "scalar-k2"])
     parser.add_argument("--families", nargs="+", default=list(FAMILIES))
-    parser.add_argument("--max-epochs", type=int, default=TrainConfig.max_epochs)
     parser.add_argument("--seeds", type=int, default=1, help="seeds per family for the NaN count")
+    parser.add_argument("--jobs", type=int, default=2, help="trainings at once, one core each")
     parser.add_argument("--root", type=Path, default=Path("datasets"))
     parser.add_argument("--runs", type=Path, default=Path("benchmarks/runs"))
     parser.add_argument(
         "--json", type=Path, default=Path("benchmarks/results/train_families.json")
     )
     args = parser.parse_args()
-    torch.set_num_threads(os.cpu_count() or 1)
 
-    results = []
+    tasks = []
     for name in args.datasets:
         folder = dataset_folder(name, args.root)
+        K = load_recipe(RECIPES / f"{name}.toml").K
         for family in args.families:
-            row = {"dataset": name, "family": family, "diverged_seeds": 0}
             for seed in range(args.seeds):
-                run = args.runs / f"{family}.{name}.seed{seed}"
-                config = TrainConfig(max_epochs=args.max_epochs, seed=seed)
-                start = time.perf_counter()
-                try:
-                    result = train(folder, family, out=run, config=config, progress=seed == 0)
-                except TrainingDiverged:
-                    row["diverged_seeds"] += 1
-                    continue
-                if seed == 0:
-                    row["train_seconds"] = time.perf_counter() - start
-                    row["epochs"] = result.epochs
-                    row["metrics"] = evaluate_run(run, plots=True)
-            results.append(row)
-            args.json.parent.mkdir(parents=True, exist_ok=True)
-            args.json.write_text(json.dumps({"machine": machine(), "results": results}, indent=2))
+                tasks.append(
+                    {
+                        "dataset": name,
+                        "K": K,
+                        "family": family,
+                        "seed": seed,
+                        "folder": str(folder),
+                        "runs": str(args.runs),
+                    }
+                )
+    # The longest trainings first, so that the two cores finish together.
+    tasks.sort(key=lambda task: -SETTINGS[(task["family"], task["K"])][0].get("max_epochs", 0))
+    done = []
+    context = multiprocessing.get_context("spawn")
+    with context.Pool(args.jobs, maxtasksperchild=1) as pool, Progress() as progress:
+        bar = progress.add_task("trainings", total=len(tasks))
+        for outcome in pool.imap_unordered(run_one, tasks):
+            done.append(outcome)
+            progress.advance(bar)
+    results = summarise(done, args.datasets, args.families)
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    args.json.write_text(json.dumps({"machine": machine(args.jobs), "results": results}, indent=2))
     print_table(results)
 
 
-def machine() -> dict:
+def summarise(done: list[dict], datasets: list[str], families: list[str]) -> list[dict]:
+    r"""One row per dataset and family: seed 0's metrics and the count of diverged seeds."""
+    results = []
+    for name in datasets:
+        for family in families:
+            runs = [r for r in done if r["dataset"] == name and r["family"] == family]
+            first = next(r for r in runs if r["seed"] == 0)
+            row = {
+                "dataset": name,
+                "family": family,
+                "seeds": len(runs),
+                "diverged_seeds": sum(r["diverged"] for r in runs),
+            }
+            if not first["diverged"]:
+                keys = ("train_seconds", "epochs", "settings", "metrics")
+                row.update({key: first[key] for key in keys})
+            results.append(row)
+    return results
+
+
+def machine(jobs: int) -> dict:
     cpu = platform.processor()
     for line in Path("/proc/cpuinfo").read_text().splitlines():
         if line.startswith("model name"):
@@ -80,14 +156,16 @@ def machine() -> dict:
         "cpu": cpu,
         "cores": os.cpu_count(),
         "torch": torch.__version__,
-        "threads": torch.get_num_threads(),
+        "threads_per_training": 1,
+        "trainings_at_once": jobs,
         "python": platform.python_version(),
     }
 
 
 def print_table(results: list[dict]) -> None:
     table = Table(title="families on Table I datasets (test split)")
-    for column in ("dataset", "family", "NLL ± SE", "gap ± SE", "Hellinger", "train", "NaN"):
+    columns = ("dataset", "family", "NLL ± SE", "gap ± SE", "Hellinger", "train", "NaN seeds")
+    for column in columns:
         table.add_column(column, justify="left" if column in ("dataset", "family") else "right")
     for row in results:
         metrics = row.get("metrics")
@@ -104,7 +182,7 @@ def print_table(results: list[dict]) -> None:
             f"{nll['gap']:.4f} ± {nll['gap_se']:.4f}" if nll.get("gap") is not None else "n/a",
             f"{hellinger['mean']:.4f}" if hellinger else "n/a",
             f"{row['train_seconds'] / 60:.1f} min ({row['epochs']} ep)",
-            f"{row['diverged_seeds']}",
+            f"{row['diverged_seeds']} / {row['seeds']}",
         )
     Console().print(table)
 

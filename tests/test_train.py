@@ -152,6 +152,14 @@ def test_learning_rate_schedule():
     assert rates[-1] == pytest.approx(0.01, abs=1e-3)
 
 
+def test_early_stopping_counts_in_the_second_half_only(quickstart, tmp_path, monkeypatch):
+    # A validation NLL that never improves after the first epoch: every later epoch is stale.
+    monkeypatch.setattr(training, "mean_nll", lambda model, condition, residual: 1.0)
+    config = TrainConfig(max_epochs=10, batch_size=1000, warmup_epochs=1, patience=2)
+    result = train(quickstart, "gaussian", out=tmp_path / "run", config=config, progress=False)
+    assert result.stopped_early and result.epochs == 7
+
+
 def test_two_gloo_processes_match_one(quickstart, tmp_path):
     common = [quickstart, "--family", "gmm", "--max-epochs", "2", "--batch-size", "500"]
     environment = {**os.environ, "OMP_NUM_THREADS": "1"}

@@ -1,10 +1,10 @@
 r"""Maximum-likelihood training of a model family on a built dataset: ``zoo train``.
 
 AdamW with a warm-up + cosine learning-rate schedule, gradient clipping, early stopping on the
-validation NLL, best and last checkpoints, bit-exact ``resume``, a JSONL log, and a guard that
-stops on a non-finite loss and keeps the last good checkpoint. Under ``torchrun`` each process
-takes an equal share of every global batch and gradients are averaged with gloo, so N processes
-compute what one process computes on the same global batch.
+validation NLL in the schedule's second half, best and last checkpoints, bit-exact ``resume``,
+a JSONL log, and a guard that stops on a non-finite loss and keeps the last good checkpoint.
+Under ``torchrun`` each process takes an equal share of every global batch and gradients are
+averaged with gloo, so N processes compute what one process computes on the same global batch.
 """
 
 __all__ = ["TrainConfig", "TrainResult", "TrainingDiverged", "learning_rate", "mean_nll", "train"]
@@ -57,7 +57,9 @@ class TrainConfig:
         weight_decay: AdamW weight decay.
         warmup_epochs: Linear warm-up before the cosine decay.
         clip_norm: Gradient-norm clipping threshold.
-        patience: Epochs without a better validation NLL before stopping.
+        patience: Epochs without a better validation NLL before stopping, counted in the
+            second half of the schedule only: before it a stale validation NLL is mostly the
+            noise of large steps, which the decay of the learning rate still removes.
         seed: Seed of the initial weights and of every epoch's shuffle.
     """
 
@@ -67,7 +69,7 @@ class TrainConfig:
     weight_decay: float = 1e-4
     warmup_epochs: int = 2
     clip_norm: float = 5.0
-    patience: int = 12
+    patience: int = 20
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -265,7 +267,7 @@ def train(
             improved = val_nll < state["best_val_nll"]
             if improved:
                 state["best_val_nll"], state["stale_epochs"] = val_nll, 0
-            else:
+            elif 2 * state["epoch"] > config.max_epochs:
                 state["stale_epochs"] += 1
             if rank == 0:
                 if improved:
