@@ -155,6 +155,45 @@ def eval_command(
     console.print(f"wrote {run / 'metrics.json'}")
 
 
+@app.command("export")
+def export_command(
+    run: Annotated[Path, typer.Argument(help="A run folder written by zoo train.")],
+    onnx: Annotated[
+        bool, typer.Option("--onnx", help="ONNX graphs, test data and a manifest.")
+    ] = False,
+    out: Annotated[Path | None, typer.Option(help="Export folder [export/<model-id>].")] = None,
+) -> None:
+    r"""Export a trained run to ONNX graphs that zoo.runtime runs without torch."""
+    if not onnx:
+        raise InputError("say which format to export: --onnx (the only one)")
+    from zoo.export import export_run, parity_table
+
+    result = export_run(run, out=out)
+    console.print(parity_table(result.manifest))
+    console.print(f"wrote {result.folder}")
+
+
+@app.command("bench")
+def bench_command(
+    export: Annotated[Path, typer.Argument(help="An export folder written by zoo export.")],
+    json: Annotated[
+        Path | None, typer.Option("--json", help="Results file [EXPORT/bench.json].")
+    ] = None,
+    threads: Annotated[int, typer.Option(help="Threads of onnxruntime and of torch.")] = 1,
+    torch: Annotated[bool, typer.Option(help="Time torch eager too, if the run is here.")] = True,
+    seconds: Annotated[float, typer.Option(help="Seconds per measurement.")] = 0.5,
+) -> None:
+    r"""Time every graph: onnxruntime against torch eager, batch 1 and 1,024, a TRN frame."""
+    from zoo.bench import bench, bench_table
+    from zoo.files import write_json
+
+    results = bench(export, threads=threads, torch_eager=torch, seconds=seconds)
+    console.print(bench_table(results))
+    path = json if json is not None else export / "bench.json"
+    write_json(path, results)
+    console.print(f"wrote {path}")
+
+
 @app.command()
 def quickstart(
     out: Annotated[Path, typer.Option(help="Folder for datasets/ and runs/.")] = Path("."),
@@ -162,11 +201,15 @@ def quickstart(
         "datasets/quickstart.toml"
     ),
 ) -> None:
-    r"""The main job: build the quickstart data, train a gmm, evaluate it against the truth."""
+    r"""The main job: build the quickstart data, train a gmm, evaluate it against the truth,
+    export it to ONNX and bench it."""
+    from zoo.bench import bench, bench_table
     from zoo.checkpoint import CONFIG
     from zoo.data import build_dataset, load_recipe
     from zoo.data.info import summary_table
     from zoo.evaluate import evaluate_run, metrics_table
+    from zoo.export import export_run, parity_table
+    from zoo.files import write_json
     from zoo.train import TrainConfig, train
 
     result = build_dataset(load_recipe(recipe), root=out / "datasets", workers=2, cards_dir=None)
@@ -183,6 +226,12 @@ def quickstart(
         f"{run}: {trained.epochs} epochs, best validation NLL {trained.best_val_nll:.4f}"
     )
     console.print(metrics_table(evaluate_run(run)))
+    exported = export_run(run, out=out / "export" / run.name)
+    console.print(parity_table(exported.manifest))
+    results = bench(exported.folder, seconds=0.2)
+    console.print(bench_table(results))
+    write_json(exported.folder / "bench.json", results)
+    console.print(f"wrote {exported.folder} and its bench.json")
 
 
 def run(argv: list[str]) -> int:

@@ -208,9 +208,10 @@ class Flow(DensityModel):
         return self._base_log_prob(*self.latent(x, eps))
 
     def grid_log_prob(self, x: Tensor, eps: Tensor) -> Tensor:
-        # (C, 1, F) features broadcast over the G shared residuals, as in sampling.
+        # (C, 1, F) features broadcast over the G shared residuals, as in sampling; x.shape[0]
+        # rather than len(x), which would fix the number of conditions of an exported graph.
         h = self.encode(x).unsqueeze(1)
-        z = self.standardise(eps).expand(len(x), *eps.shape)
+        z = self.standardise(eps).expand(x.shape[0], *eps.shape)
         return self._base_log_prob(*self._latent(h, z))
 
     def noise(self, batch: int, n: int, generator: torch.Generator | None = None) -> tuple[Tensor]:

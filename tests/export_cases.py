@@ -1,0 +1,74 @@
+"""Tiny trained runs of every family and their exports, built once per test session.
+
+Export traces every graph with the dynamo exporter (seconds each), so the test modules of the
+export, the runtime and the bench share one set of exports through :func:`exports`.
+"""
+
+import functools
+from pathlib import Path
+
+from zoo.data import build_dataset
+from zoo.data.recipe import parse_recipe
+from zoo.export import export_run
+from zoo.train import TrainConfig, train
+
+
+def _recipe(name, K, source="sged-scalar", simulator=None):
+    return {
+        "name": name,
+        "version": "1.0.0",
+        "source": source,
+        "seed": 5,
+        "K": K,
+        "shard_rows": 600,
+        "bounds": [-4.0, 4.0],
+        "splits": {"train": 600, "val": 200, "test": 100},
+        "simulator": simulator or {"modes": 2},
+    }
+
+
+DATASETS = {
+    "k2": _recipe("tiny-k2", 2),
+    "k1": _recipe("tiny-k1", 1),
+    "image": _recipe("tiny-image", 2, "sged-image", {"image_size": 8}),
+}
+SMALL = {"width": 16, "depth": 1}
+CASES = {
+    # case: (dataset, family, hyper-parameters)
+    "fixed-gaussian": ("k2", "fixed-gaussian", {"background": True}),
+    "gaussian": ("k2", "gaussian", SMALL),
+    "gmm": ("k2", "gmm", {**SMALL, "components": 3, "background": True}),
+    "discretized": ("k2", "discretized", {**SMALL, "bins": 16}),
+    "flow": ("k2", "flow", {**SMALL, "transforms": 2, "hidden": 16}),
+    "flow-k1": ("k1", "flow", {**SMALL, "transforms": 2, "bins": 8}),
+    "gmm-image": ("image", "gmm", {**SMALL, "components": 2}),
+}
+GRAPHS = {
+    "fixed-gaussian": {"log_prob", "grid_log_prob", "sample", "params"},
+    "gaussian": {"log_prob", "grid_log_prob", "sample", "params"},
+    "gmm": {"log_prob", "grid_log_prob", "sample", "params"},
+    "discretized": {"log_prob", "grid_log_prob", "sample", "bin_probs"},
+    "flow": {"log_prob", "grid_log_prob", "sample"},
+}
+FAST = TrainConfig(max_epochs=2, batch_size=200, learning_rate=3e-3, warmup_epochs=1)
+
+
+@functools.cache
+def _exports(root):
+    root = Path(root)
+    folders = {
+        key: build_dataset(parse_recipe(recipe), root=root / "data", progress=False).folder
+        for key, recipe in DATASETS.items()
+    }
+    exported = {}
+    for case, (dataset, family, options) in CASES.items():
+        run = root / "runs" / case
+        train(folders[dataset], family, out=run, config=FAST, hyperparameters=options,
+              progress=False)  # fmt: skip
+        exported[case] = export_run(run, root / "export" / case)
+    return folders, exported
+
+
+def exports(tmp_path_factory):
+    """The built datasets and the export of every case, made on first use."""
+    return _exports(str(tmp_path_factory.getbasetemp() / "exports"))

@@ -1,0 +1,91 @@
+"""zoo bench: the table's rows, the TRN frame, the targets, the torch column and the CLI."""
+
+import json
+import shutil
+
+import pytest
+import torch
+from export_cases import exports
+from rich.console import Console
+
+from zoo.bench import FRAME_SAMPLES, FRAME_SURFACES, bench, bench_table
+from zoo.cli import run
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    return exports(tmp_path_factory)[1]
+
+
+def _text(results):
+    console = Console(width=200, record=True)
+    console.print(bench_table(results))
+    return console.export_text()
+
+
+def test_every_graph_both_engines_and_the_targets(exported):
+    threads = torch.get_num_threads()
+    results = bench(exported["gmm"].folder, seconds=0.01)
+    assert torch.get_num_threads() == threads
+    assert [row["graph"] for row in results["graphs"]] == ["log_prob", "sample", "params"]
+    for row in results["graphs"]:
+        one, many = row["batch1"], row["batch1024"]
+        assert 0 < one["onnxruntime"]["median_us"] <= one["onnxruntime"]["p90_us"]
+        assert one["torch"]["median_us"] > 0 and one["speedup"] > 0
+        assert many["onnxruntime_rows_per_s"] > 0 and many["torch_rows_per_s"] > 0
+    (frame,) = results["trn_frame"]
+    assert frame["operation"] == "grid_log_prob"
+    assert frame["surfaces"] == FRAME_SURFACES and frame["evaluations"] == FRAME_SURFACES * 1024
+    assert [t["limit"] for t in results["targets"]] == [50.0, 3.0, 20.0]
+    assert all(isinstance(t["met"], bool) for t in results["targets"])
+    assert results["torch"].startswith("torch") and results["torch_skipped"] is None
+    text = _text(results)
+    for expected in ("log_prob", "params", "TRN grid_log_prob", "batch-1 log_prob median"):
+        assert expected in text
+
+
+def test_flow_frame_samples_and_image_frame_uses_the_image(exported):
+    results = bench(exported["flow"].folder, seconds=0.01, torch_eager=False)
+    frames = {f["operation"]: f for f in results["trn_frame"]}
+    assert frames["sample"]["evaluations"] == FRAME_SURFACES * FRAME_SAMPLES
+    assert results["targets"][2]["target"] == "TRN frame, sample (ms)"
+    assert results["targets"][1]["met"] is None and "not asked for" in results["torch_skipped"]
+    results = bench(exported["gmm-image"].folder, seconds=0.01, torch_eager=False)
+    assert results["trn_frame"][0]["evaluations"] == FRAME_SURFACES * 8 * 8
+    # Image conditions: the batch-1 latency target is for vector conditions only.
+    assert results["targets"][0]["met"] is None
+
+
+def test_torch_column_is_skipped_without_the_run(exported, tmp_path):
+    folder = tmp_path / "moved"
+    shutil.copytree(exported["discretized"].folder, folder)
+    manifest = json.loads((folder / "manifest.json").read_text())
+    manifest["run"]["folder"] = str(tmp_path / "gone")
+    (folder / "manifest.json").write_text(json.dumps(manifest))
+    results = bench(folder, seconds=0.01)
+    assert "is not here" in results["torch_skipped"] and results["torch"] is None
+    assert all(row["batch1"]["torch"] is None for row in results["graphs"])
+    assert "torch column skipped" in _text(results)
+    manifest["run"]["folder"] = exported["discretized"].manifest["run"]["folder"]
+    manifest["run"]["model_sha256"] = "0" * 64
+    (folder / "manifest.json").write_text(json.dumps(manifest))
+    assert "changed since the export" in bench(folder, seconds=0.01)["torch_skipped"]
+
+
+def test_cli_writes_json_and_refuses_bad_input(exported, tmp_path, capsys):
+    folder = tmp_path / "fixed"
+    shutil.copytree(exported["fixed-gaussian"].folder, folder)
+    assert run(["bench", str(folder), "--seconds", "0.01", "--no-torch"]) == 0
+    assert "TRN" in capsys.readouterr().out
+    assert json.loads((folder / "bench.json").read_text())["family"] == "fixed-gaussian"
+    path = tmp_path / "results.json"
+    assert run(["bench", str(folder), "--seconds", "0.01", "--json", str(path)]) == 0
+    assert json.loads(path.read_text())["graphs"][0]["batch1"]["torch"] is not None
+    for argv, message in [
+        (["bench", str(tmp_path / "nothing")], "not an export folder"),
+        (["bench", str(folder), "--threads", "0"], "threads must be a positive integer"),
+    ]:
+        capsys.readouterr()
+        assert run(argv) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("error: ") and "\n" not in err and message in err

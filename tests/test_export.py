@@ -1,0 +1,148 @@
+"""Export: every family's graphs, manifest, metadata, parity and test data; failures."""
+
+import dataclasses
+import hashlib
+import json
+import shutil
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import pytest
+import torch
+from export_cases import CASES, GRAPHS, exports
+
+from zoo.cli import run
+from zoo.errors import InputError
+from zoo.export import ParityError, export_run
+from zoo.export import exporter as exporting
+from zoo.export.parity import TOLERANCE
+from zoo.export.test_data import read_test_data
+from zoo.runtime import check_manifest
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    return exports(tmp_path_factory)[1]
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_graphs_manifest_and_metadata(exported, case):
+    result = exported[case]
+    manifest = json.loads((result.folder / "manifest.json").read_text())
+    check_manifest(manifest)
+    assert manifest == json.loads(json.dumps(result.manifest))
+    family = CASES[case][1]
+    assert manifest["family"] == family and set(manifest["graphs"]) == GRAPHS[family]
+    assert manifest["opset"] >= 18 and manifest["run"]["model_sha256"]
+    assert manifest["support"] == ("bounds" if family == "discretized" else "real")
+    # Single-file graphs: nothing beside them but the manifest and the test data.
+    files = {p.name for p in result.folder.iterdir()}
+    assert files == {"manifest.json", *GRAPHS[family], *(f"{g}.onnx" for g in GRAPHS[family])}
+    for name, entry in manifest["graphs"].items():
+        path = result.folder / entry["file"]
+        assert hashlib.sha256(path.read_bytes()).hexdigest() == entry["sha256"]
+        model = onnx.load(str(path))
+        onnx.checker.check_model(model, full_check=True)
+        assert max(o.version for o in model.opset_import if o.domain in ("", "ai.onnx")) >= 18
+        meta = {p.key: p.value for p in model.metadata_props}
+        assert meta["graph"] == name and meta["family"] == family
+        assert meta["model_id"] == manifest["model_id"] and int(meta["K"]) == manifest["K"]
+        inputs = [i.name for i in model.graph.input]
+        assert inputs == [i["name"] for i in entry["inputs"]]
+        # The batch axis is dynamic, named as in the manifest.
+        first = model.graph.input[0].type.tensor_type.shape.dim[0]
+        assert first.dim_param == "batch" and not first.HasField("dim_value")
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_parity_was_measured_and_holds(exported, case):
+    for name, entry in exported[case].manifest["graphs"].items():
+        parity = entry["parity"]
+        assert parity["ok"], (name, parity)
+        assert set(parity["probes"]) == {
+            "random-1",
+            "random-1000",
+            "out-of-bounds-1",
+            "out-of-bounds-1000",
+            "test-data",
+        }
+        # Tiny models are well conditioned: the plain float32 difference is small too.
+        assert parity["max_abs_diff_below_10"] <= TOLERANCE, (name, parity)
+
+
+def test_bounded_family_gives_the_same_minus_inf_rows(exported):
+    graphs = exported["discretized"].manifest["graphs"]
+    for name in ("log_prob", "grid_log_prob"):
+        probes = graphs[name]["parity"]["probes"]
+        assert probes["out-of-bounds-1000"]["nonfinite"] > 100
+        assert probes["random-1000"]["nonfinite"] < probes["out-of-bounds-1000"]["nonfinite"]
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_test_data_sets_reproduce(exported, case):
+    folder = exported[case].folder
+    for name, entry in exported[case].manifest["graphs"].items():
+        session = ort.InferenceSession(str(folder / entry["file"]))
+        inputs, outputs = read_test_data(folder / entry["test_data"])
+        assert list(inputs) == [i["name"] for i in entry["inputs"]]
+        assert list(outputs) == [o["name"] for o in entry["outputs"]]
+        for got, (key, want) in zip(session.run(None, inputs), outputs.items(), strict=True):
+            assert got.shape == want.shape, (name, key)
+            np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-4, err_msg=f"{name} {key}")
+    if CASES[case][1] == "discretized":
+        _, outputs = read_test_data(folder / "log_prob" / "test_data_set_0")
+        assert np.isneginf(outputs["log_prob"]).any()
+
+
+class _Shifted(torch.nn.Module):
+    def __init__(self, module):
+        super().__init__()
+        self.module = module
+
+    def forward(self, condition, residual):
+        return self.module(condition, residual) + 1e-3
+
+
+def test_a_graph_that_differs_fails_the_export(exported, tmp_path, monkeypatch):
+    original = exporting.export_graph
+
+    def export_wrong(spec, example, path, metadata):
+        # Traces log_prob 1e-3 off the wrapper that parity compares it with.
+        wrong = dataclasses.replace(spec, module=_Shifted(spec.module))
+        return original(wrong, example, path, metadata)
+
+    monkeypatch.setattr(exporting, "export_graph", export_wrong)
+    run_folder = exported["gaussian"].manifest["run"]["folder"]
+    out = tmp_path / "export"
+    with pytest.raises(ParityError, match="log_prob.onnx does not reproduce"):
+        export_run(run_folder, out)
+    assert not list(tmp_path.iterdir())  # neither the export nor its partial folder
+    assert run(["export", run_folder, "--onnx", "--out", str(out)]) == 1
+
+
+def test_reexport_replaces_and_bad_input_is_refused(exported, tmp_path, capsys):
+    run_folder = exported["fixed-gaussian"].manifest["run"]["folder"]
+    out = tmp_path / "fixed"
+    shutil.copytree(exported["fixed-gaussian"].folder, out)
+    (out / "stale.txt").write_text("from an earlier export")
+    assert run(["export", run_folder, "--onnx", "--out", str(out)]) == 0
+    assert "grid_log_prob" in capsys.readouterr().out
+    assert not (out / "stale.txt").exists() and (out / "manifest.json").exists()
+    with pytest.raises(InputError, match="not a trained run folder"):
+        export_run(tmp_path, tmp_path / "x")
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("mine")
+    with pytest.raises(InputError, match="not an export folder"):
+        export_run(run_folder, foreign)
+    assert (foreign / "notes.txt").exists()
+    for argv, message in [
+        (["export", str(tmp_path / "nothing"), "--onnx"], "not a trained run folder"),
+        (["export", run_folder], "--onnx"),
+        (["export", run_folder, "--onnx", "--out", str(foreign)], "not an export folder"),
+    ]:
+        capsys.readouterr()
+        assert run(argv) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("error: ") and "\n" not in err and message in err

@@ -1,0 +1,207 @@
+r"""``zoo export --onnx``: a trained run folder to ONNX graphs, test data and a manifest.
+
+Every graph is traced, checked by :mod:`onnx.checker`, run by onnxruntime on the probes of
+:mod:`zoo.export.parity` against the torch model, and given a ``test_data_set_0``. The folder
+is built under a temporary name and moved into place only when every graph passes, so an
+export folder with a manifest always holds graphs that reproduce their model.
+"""
+
+__all__ = ["ExportResult", "export_run"]
+
+import copy
+import hashlib
+import json
+import os
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import onnxruntime as ort
+import torch
+
+from zoo.checkpoint import MODEL, load_config, load_model
+from zoo.errors import InputError
+from zoo.export.manifest import (
+    EXPORT_FORMAT,
+    MANIFEST,
+    graph_entry,
+    graph_metadata,
+    model_entry,
+)
+from zoo.export.onnx import OPSET, export_graph
+from zoo.export.parity import (
+    PROBES,
+    Comparison,
+    ParityError,
+    compare,
+    probe_inputs,
+    summarise,
+)
+from zoo.export.test_data import TEST_DATA, write_test_data
+from zoo.export.wrappers import GraphSpec, graph_specs
+from zoo.files import write_json
+from zoo.models import DensityModel
+
+TEST_ROWS = 8
+r"""Evaluations in each graph's test data set."""
+
+
+@dataclass(frozen=True)
+class ExportResult:
+    r"""Where the export is and what its manifest says."""
+
+    folder: Path
+    manifest: dict[str, Any]
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _example(model: DensityModel, spec: GraphSpec) -> tuple[torch.Tensor, ...]:
+    r"""Tracing inputs whose dynamic axes all differ and exceed one: batch 3, grid 5,
+    samples 4."""
+    sizes = {"batch": 3, "grid": 5, "samples": 4}
+    return tuple(
+        torch.rand(*(sizes.get(size, size) for size in tensor.shape)) for tensor in spec.inputs
+    )
+
+
+def _prepare(out: Path) -> Path:
+    r"""The temporary folder to build ``out`` in; refuses to replace a folder that is not an
+    export."""
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        manifest = out / MANIFEST
+        try:
+            ours = json.loads(manifest.read_text()).get("format") == EXPORT_FORMAT
+        except (OSError, ValueError, AttributeError):
+            ours = False
+        if not ours:
+            raise InputError(f"{out} exists and is not an export folder; choose another --out")
+    partial = out.with_name(f"{out.name}.partial-{os.getpid()}")
+    shutil.rmtree(partial, ignore_errors=True)
+    try:
+        partial.mkdir(parents=True)
+    except OSError as error:
+        raise InputError(f"cannot write export folder {out}: {error.strerror}") from None
+    return partial
+
+
+def _install(partial: Path, out: Path) -> None:
+    r"""Moves the finished folder to ``out``, replacing an earlier export."""
+    if out.exists():
+        old = out.with_name(f"{out.name}.old-{os.getpid()}")
+        os.replace(out, old)
+        os.replace(partial, out)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.replace(partial, out)
+
+
+def _session(path: Path) -> ort.InferenceSession:
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = 1
+    options.inter_op_num_threads = 1
+    return ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+
+
+def _torch_outputs(module: torch.nn.Module, inputs: tuple[torch.Tensor, ...]) -> list[np.ndarray]:
+    with torch.no_grad():
+        outputs = module(*inputs)
+    return [o.numpy() for o in (outputs if isinstance(outputs, tuple) else (outputs,))]
+
+
+def _probe(
+    spec: GraphSpec,
+    reference: GraphSpec,
+    session: ort.InferenceSession,
+    inputs: tuple[torch.Tensor, ...],
+) -> tuple[Comparison, list[np.ndarray]]:
+    r"""Parity of one probe, and the float32 torch outputs."""
+    expected = _torch_outputs(spec.module, inputs)
+    truth = _torch_outputs(reference.module, tuple(x.double() for x in inputs))
+    feed = {t.name: x.numpy() for t, x in zip(spec.inputs, inputs, strict=True)}
+    names = [tensor.name for tensor in spec.outputs]
+    return compare(expected, session.run(None, feed), truth, names), expected
+
+
+def _export_graph(
+    model: DensityModel,
+    spec: GraphSpec,
+    reference: GraphSpec,
+    folder: Path,
+    entry: dict[str, Any],
+) -> dict[str, Any]:
+    r"""Exports, checks and writes the test data of one graph; returns its manifest entry.
+
+    Raises:
+        ParityError: onnxruntime does not reproduce the torch model on some probe.
+    """
+    path = folder / f"{spec.name}.onnx"
+    export_graph(spec, _example(model, spec), path, graph_metadata(entry, spec.name))
+    session = _session(path)
+    results = {}
+    for probe, (batch, out_of_bounds) in PROBES.items():
+        inputs = probe_inputs(model, spec, batch, out_of_bounds)
+        results[probe], _ = _probe(spec, reference, session, inputs)
+    # Residuals beyond the bounds but conditions like the data's: test data that any runtime
+    # reproduces to a few float32 steps, with the -inf rows of a bounded family.
+    inputs = probe_inputs(model, spec, TEST_ROWS, out_of_bounds=True, seed=7, far=False)
+    results["test-data"], expected = _probe(spec, reference, session, inputs)
+    parity = summarise(results)
+    if not parity["ok"]:
+        raise ParityError(
+            f"{spec.name}.onnx does not reproduce the torch model ({parity['problem']})"
+        )
+    write_test_data(
+        folder / spec.name,
+        [(t.name, x.numpy()) for t, x in zip(spec.inputs, inputs, strict=True)],
+        [(t.name, x) for t, x in zip(spec.outputs, expected, strict=True)],
+    )
+    return graph_entry(
+        spec,
+        _sha256(path),
+        path.stat().st_size,
+        f"{spec.name}/{TEST_DATA}",
+        parity,
+    )
+
+
+def export_run(run: Path, out: Path | None = None) -> ExportResult:
+    r"""Exports a trained run folder to ONNX graphs and a manifest.
+
+    Arguments:
+        run: A run folder written by ``zoo train``.
+        out: The export folder; defaults to ``export/<model-id>``. An earlier export there is
+            replaced.
+
+    Returns:
+        The export folder and its manifest.
+
+    Raises:
+        InputError: ``run`` is not a trained run folder, or ``out`` exists and is not an
+            export folder.
+        ParityError: A graph does not reproduce the torch model; nothing is written.
+    """
+    run = Path(run)
+    config = load_config(run)
+    model = load_model(run)
+    out = Path(out) if out is not None else Path("export") / config["model_id"]
+    entry = model_entry(model, config, run, _sha256(run / MODEL), OPSET)
+    # The float64 twin is the reference that parity judges both float32 evaluations by.
+    references = {spec.name: spec for spec in graph_specs(copy.deepcopy(model).double())}
+    partial = _prepare(out)
+    try:
+        graphs = {
+            spec.name: _export_graph(model, spec, references[spec.name], partial, entry)
+            for spec in graph_specs(model)
+        }
+        manifest = {**entry, "graphs": graphs}
+        write_json(partial / MANIFEST, manifest)
+        _install(partial, out)
+    except BaseException:
+        shutil.rmtree(partial, ignore_errors=True)
+        raise
+    return ExportResult(out, manifest)

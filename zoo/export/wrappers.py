@@ -1,0 +1,195 @@
+r"""One :class:`torch.nn.Module` per exported graph, with explicit positional inputs.
+
+The exporter traces a module's ``forward``; these wrappers give every operation of a family its
+own ``forward`` with named tensor arguments (no ``*args``, which the exporter cannot name), and
+:func:`graph_specs` says which graphs a family has, with the names, shapes and distributions of
+their inputs and outputs. Shapes name their dynamic axes: ``batch`` (conditions), ``grid``
+(residuals shared by every condition) and ``samples`` (draws per condition).
+"""
+
+__all__ = [
+    "BinProbs",
+    "GraphSpec",
+    "GridLogProb",
+    "LogProb",
+    "NoiseSpec",
+    "Params",
+    "SampleBins",
+    "SampleMixture",
+    "SampleNormal",
+    "TensorSpec",
+    "graph_specs",
+]
+
+from dataclasses import dataclass
+
+from torch import Tensor, nn
+
+from zoo.models import DensityModel
+
+Shape = tuple[int | str, ...]
+
+PARAMS = ("weight", "mean", "covariance", "lower", "diagonal", "background")
+r"""The outputs of ``params``, in order: a mixture of LDL Gaussians and a background weight."""
+
+
+@dataclass(frozen=True)
+class TensorSpec:
+    r"""A graph input or output: its name and shape, with dynamic axes named."""
+
+    name: str
+    shape: Shape
+
+
+@dataclass(frozen=True)
+class NoiseSpec:
+    r"""A random input of ``sample``: ``uniform`` on :math:`[0, 1)` or standard ``normal``."""
+
+    name: str
+    distribution: str
+    shape: Shape
+
+
+@dataclass(frozen=True)
+class GraphSpec:
+    r"""An exported operation: the wrapper to trace and its inputs and outputs."""
+
+    name: str
+    module: nn.Module
+    inputs: tuple[TensorSpec, ...]
+    outputs: tuple[TensorSpec, ...]
+    noise: tuple[NoiseSpec, ...] = ()
+
+
+class _Wrapper(nn.Module):
+    def __init__(self, model: DensityModel) -> None:
+        super().__init__()
+        self.model = model
+
+
+class LogProb(_Wrapper):
+    r"""``log_prob(condition, residual)``: :math:`(B, *C)`, :math:`(B, K)` to :math:`(B,)`."""
+
+    def forward(self, condition: Tensor, residual: Tensor) -> Tensor:
+        return self.model.log_prob(condition, residual)
+
+
+class GridLogProb(_Wrapper):
+    r"""``grid_log_prob(condition, residual)``: every residual of :math:`(G, K)` under every
+    condition of :math:`(B, *C)`, to :math:`(B, G)`; each condition is encoded once."""
+
+    def forward(self, condition: Tensor, residual: Tensor) -> Tensor:
+        return self.model.grid_log_prob(condition, residual)
+
+
+class Params(_Wrapper):
+    r"""``params(condition)``: the mixture outputs of :data:`PARAMS` in order."""
+
+    def forward(self, condition: Tensor) -> tuple[Tensor, ...]:
+        params = self.model.params(condition)
+        return tuple(params[name] for name in PARAMS)
+
+
+class BinProbs(_Wrapper):
+    r"""``bin_probs(condition)``: :math:`(B, *C)` to :math:`(B, N, \dots, N)`."""
+
+    def forward(self, condition: Tensor) -> Tensor:
+        return self.model.bin_probs(condition)
+
+
+class SampleNormal(_Wrapper):
+    r"""``sample(condition, z)`` of the Gaussian and the flow: standard normal
+    :math:`(B, n, K)` to residuals :math:`(B, n, K)`."""
+
+    def forward(self, condition: Tensor, z: Tensor) -> Tensor:
+        return self.model.sample_from_noise(condition, z)
+
+
+class SampleMixture(_Wrapper):
+    r"""``sample(condition, u, z, v)`` of the mixtures: the component uniform :math:`(B, n)`,
+    the Gaussian's standard normal and the background's uniform :math:`(B, n, K)`."""
+
+    def forward(self, condition: Tensor, u: Tensor, z: Tensor, v: Tensor) -> Tensor:
+        return self.model.sample_from_noise(condition, u, z, v)
+
+
+class SampleBins(_Wrapper):
+    r"""``sample(condition, u, v)`` of the discretized family: the bin uniform :math:`(B, n)`
+    and the uniform :math:`(B, n, K)` within the bin."""
+
+    def forward(self, condition: Tensor, u: Tensor, v: Tensor) -> Tensor:
+        return self.model.sample_from_noise(condition, u, v)
+
+
+def _noise(family: str, K: int) -> tuple[type[_Wrapper], tuple[NoiseSpec, ...]]:
+    r"""The sample wrapper of a family and its noise, as the family's ``noise`` draws it."""
+    per_row, per_dimension = ("batch", "samples"), ("batch", "samples", K)
+    if family in ("gaussian", "flow"):
+        return SampleNormal, (NoiseSpec("z", "normal", per_dimension),)
+    if family in ("gmm", "fixed-gaussian"):
+        return SampleMixture, (
+            NoiseSpec("u", "uniform", per_row),
+            NoiseSpec("z", "normal", per_dimension),
+            NoiseSpec("v", "uniform", per_dimension),
+        )
+    if family == "discretized":
+        return SampleBins, (
+            NoiseSpec("u", "uniform", per_row),
+            NoiseSpec("v", "uniform", per_dimension),
+        )
+    raise ValueError(f"no graphs for family {family!r}")
+
+
+def graph_specs(model: DensityModel) -> list[GraphSpec]:
+    r"""The graphs of a model's family, in export order.
+
+    Every family has ``log_prob``, ``grid_log_prob`` and ``sample``; the Gaussian families add
+    ``params`` and the discretized family ``bin_probs``.
+
+    Raises:
+        ValueError: A family without graphs.
+    """
+    K, shape = model.K, tuple(model.spec.condition_shape)
+    condition = TensorSpec("condition", ("batch", *shape))
+    sampler, noise = _noise(model.family, K)
+    specs = [
+        GraphSpec(
+            "log_prob",
+            LogProb(model),
+            (condition, TensorSpec("residual", ("batch", K))),
+            (TensorSpec("log_prob", ("batch",)),),
+        ),
+        GraphSpec(
+            "grid_log_prob",
+            GridLogProb(model),
+            (condition, TensorSpec("residual", ("grid", K))),
+            (TensorSpec("log_prob", ("batch", "grid")),),
+        ),
+        GraphSpec(
+            "sample",
+            sampler(model),
+            (condition, *(TensorSpec(n.name, n.shape) for n in noise)),
+            (TensorSpec("sample", ("batch", "samples", K)),),
+            noise,
+        ),
+    ]
+    if hasattr(model, "params"):
+        N = getattr(model, "components", 1)
+        shapes = {
+            "weight": ("batch", N),
+            "mean": ("batch", N, K),
+            "covariance": ("batch", N, K, K),
+            "lower": ("batch", N, K, K),
+            "diagonal": ("batch", N, K),
+            "background": ("batch",),
+        }
+        outputs = tuple(TensorSpec(name, shapes[name]) for name in PARAMS)
+        specs.append(GraphSpec("params", Params(model), (condition,), outputs))
+    if hasattr(model, "bin_probs"):
+        bins = ("batch", *(model.bins,) * K)
+        specs.append(
+            GraphSpec("bin_probs", BinProbs(model), (condition,), (TensorSpec("bin_probs", bins),))
+        )
+    for spec in specs:
+        spec.module.eval()
+    return specs

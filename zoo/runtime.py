@@ -1,0 +1,322 @@
+r"""A torch-free runtime for exported models: numpy and onnxruntime, for estimators to embed.
+
+:meth:`DensityModel.load` opens an export folder written by ``zoo export --onnx``: it checks the
+manifest, the sha256 of every graph against it and each graph's own metadata, and keeps one
+long-lived :class:`onnxruntime.InferenceSession` per graph. Inputs are validated (shape,
+float32, finiteness) before they reach a graph, with one clear :class:`~zoo.errors.InputError`.
+
+Sampling draws the family's noise with numpy and feeds it to ``sample.onnx``: the runtime's
+samples equal the torch model's for the same noise (:meth:`DensityModel.sample_from_noise`),
+not for the same seed, since numpy and torch draw different streams.
+
+Example:
+    >>> model = DensityModel.load("export/gmm.quickstart")  # doctest: +SKIP
+    >>> model.log_prob(x, eps)  # (B, *C), (B, K) -> (B,)  # doctest: +SKIP
+"""
+
+__all__ = ["DensityModel", "check_manifest", "timings"]
+
+import hashlib
+import json
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import onnxruntime as ort
+
+from zoo.errors import ChecksumError, InputError
+
+EXPORT_FORMAT = "aleatoric-zoo/export/1"
+MANIFEST = "manifest.json"
+_GRAPH_KEYS = ("file", "sha256", "inputs", "outputs")
+_MODEL_KEYS = ("format", "model_id", "family", "K", "condition_shape", "bounds", "graphs")
+
+
+def check_manifest(manifest: Any, where: str = MANIFEST) -> None:
+    r"""Checks that an export manifest has the fields the runtime relies on.
+
+    Raises:
+        InputError: A field is missing or of the wrong kind.
+    """
+
+    def fail(what: str) -> None:
+        raise InputError(f"{where} is not an aleatoric-zoo export manifest: {what}")
+
+    if not isinstance(manifest, dict):
+        fail("not a JSON object")
+    missing = [key for key in _MODEL_KEYS if key not in manifest]
+    if missing:
+        fail(f"no {', '.join(missing)}")
+    if manifest["format"] != EXPORT_FORMAT:
+        fail(f"format {manifest['format']!r}, want {EXPORT_FORMAT!r}")
+    if not isinstance(manifest["K"], int) or manifest["K"] < 1:
+        fail(f"K = {manifest['K']!r}")
+    shape = manifest["condition_shape"]
+    if not isinstance(shape, list) or not all(isinstance(s, int) and s > 0 for s in shape):
+        fail(f"condition_shape = {shape!r}")
+    bounds = manifest["bounds"]
+    if not isinstance(bounds, dict) or any(
+        len(bounds.get(side, ())) != manifest["K"] for side in ("lower", "upper")
+    ):
+        fail("bounds need K lower and K upper values")
+    graphs = manifest["graphs"]
+    if not isinstance(graphs, dict) or "log_prob" not in graphs:
+        fail("no log_prob graph")
+    for name, graph in graphs.items():
+        if not isinstance(graph, dict) or any(key not in graph for key in _GRAPH_KEYS):
+            fail(f"graph {name!r} needs {', '.join(_GRAPH_KEYS)}")
+        if name == "sample" and "noise" not in graph:
+            fail("the sample graph lists no noise")
+
+
+def _read_manifest(folder: Path) -> dict[str, Any]:
+    path = folder / MANIFEST
+    if not folder.is_dir():
+        raise InputError(f"{folder} is not an export folder (not a directory)")
+    try:
+        manifest = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise InputError(f"{folder} is not an export folder (no {MANIFEST})") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise InputError(f"cannot read {path}: {error}") from None
+    check_manifest(manifest, str(path))
+    return manifest
+
+
+def _session(data: bytes, path: Path, threads: int) -> ort.InferenceSession:
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = threads
+    options.inter_op_num_threads = 1
+    options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    try:
+        return ort.InferenceSession(data, options, providers=["CPUExecutionProvider"])
+    except Exception as error:  # noqa: BLE001 - onnxruntime raises its own untyped errors
+        raise InputError(f"onnxruntime cannot load {path}: {error}".splitlines()[0]) from None
+
+
+def timings(
+    call: Callable[[], object], seconds: float = 0.5, repeats: int = 10_000, warmup: int = 5
+) -> np.ndarray:
+    r"""Wall-clock seconds of repeated calls of ``call``.
+
+    Calls ``call`` ``warmup`` times untimed, then times single calls until ``repeats`` are
+    done or ``seconds`` have passed (at least 3 calls).
+
+    Returns:
+        The time of each timed call, in seconds.
+    """
+    for _ in range(warmup):
+        call()
+    times: list[float] = []
+    deadline = time.perf_counter() + seconds
+    while len(times) < repeats and (len(times) < 3 or time.perf_counter() < deadline):
+        start = time.perf_counter_ns()
+        call()
+        times.append((time.perf_counter_ns() - start) * 1e-9)
+    return np.asarray(times)
+
+
+class DensityModel:
+    r"""An exported conditional density :math:`p(\epsilon \mid x)`, run by onnxruntime.
+
+    The interface of the torch model: :meth:`log_prob`, :meth:`grid_log_prob`,
+    :meth:`sample`, and :meth:`params` (Gaussian families) or :meth:`bin_probs`
+    (discretized). Inputs are raw, un-normalised conditions :math:`(B, *C)` and residuals
+    :math:`(B, K)`; anything convertible to float32 arrays is accepted.
+
+    Use :meth:`load`; the constructor takes what it has checked.
+
+    Arguments:
+        folder: The export folder.
+        manifest: Its manifest.
+        sessions: One session per graph.
+    """
+
+    def __init__(
+        self, folder: Path, manifest: dict[str, Any], sessions: dict[str, ort.InferenceSession]
+    ) -> None:
+        self.folder, self.manifest, self.sessions = folder, manifest, sessions
+        self.family: str = manifest["family"]
+        self.model_id: str = manifest["model_id"]
+        self.K: int = manifest["K"]
+        self.condition_shape: tuple[int, ...] = tuple(manifest["condition_shape"])
+        self.lower = np.asarray(manifest["bounds"]["lower"], dtype=np.float32)
+        self.upper = np.asarray(manifest["bounds"]["upper"], dtype=np.float32)
+        self.noise_spec: list[dict[str, Any]] = (
+            manifest["graphs"].get("sample", {}).get("noise", [])
+        )
+        self._outputs = {
+            name: [output.name for output in session.get_outputs()]
+            for name, session in sessions.items()
+        }
+
+    @classmethod
+    def load(cls, path: str | Path, threads: int = 1) -> "DensityModel":
+        r"""Opens an export folder.
+
+        Arguments:
+            path: A folder written by ``zoo export --onnx``.
+            threads: onnxruntime's intra-op threads per graph; one suits an estimator that
+                runs one model per core.
+
+        Raises:
+            InputError: The folder, its manifest or a graph is missing or unreadable, or a
+                graph is not the one its manifest describes.
+            ChecksumError: A graph does not match the sha256 in the manifest.
+        """
+        if not isinstance(threads, int) or threads < 1:
+            raise InputError(f"threads must be a positive integer, got {threads!r}")
+        folder = Path(path)
+        manifest = _read_manifest(folder)
+        sessions = {}
+        for name, graph in manifest["graphs"].items():
+            file = folder / graph["file"]
+            try:
+                data = file.read_bytes()
+            except FileNotFoundError:
+                raise InputError(f"{file} is missing; the export folder is incomplete") from None
+            except OSError as error:
+                raise InputError(f"cannot read {file}: {error.strerror}") from None
+            if hashlib.sha256(data).hexdigest() != graph["sha256"]:
+                raise ChecksumError(f"{file} does not match the sha256 in {MANIFEST}")
+            session = _session(data, file, threads)
+            meta = session.get_modelmeta().custom_metadata_map
+            if meta.get("graph") != name or meta.get("model_id") != manifest["model_id"]:
+                raise InputError(f"{file} is not the {name} graph of {manifest['model_id']}")
+            sessions[name] = session
+        return cls(folder, manifest, sessions)
+
+    @property
+    def graphs(self) -> tuple[str, ...]:
+        r"""The names of the graphs this model has."""
+        return tuple(self.sessions)
+
+    def __repr__(self) -> str:
+        return f"DensityModel({self.model_id!r}, family={self.family!r}, K={self.K})"
+
+    # Validation: cheap enough for batch-1 calls in an estimator's loop.
+
+    @staticmethod
+    def _array(
+        value: Any, name: str, tail: tuple[int, ...], rows: int | None = None
+    ) -> np.ndarray:
+        r"""``value`` as a C-contiguous float32 array :math:`(B, *tail)`, :math:`B \geq 1`
+        (``rows`` if given), all finite."""
+        try:
+            array = np.ascontiguousarray(value, dtype=np.float32)
+        except (TypeError, ValueError):
+            raise InputError(f"{name} must be an array of numbers") from None
+        shape = array.shape
+        if (
+            len(shape) != len(tail) + 1
+            or shape[1:] != tail
+            or (rows is not None and shape[0] != rows)
+        ):
+            want = ", ".join(str(s) for s in ("B" if rows is None else rows, *tail))
+            raise InputError(f"{name} must have shape ({want}), got {shape}")
+        if shape[0] == 0:
+            raise InputError(f"{name} is empty")
+        if not np.isfinite(array).all():
+            bad = int((~np.isfinite(array)).reshape(len(array), -1).any(-1).sum())
+            raise InputError(f"{name} holds NaN or infinite values ({bad} of {len(array)} rows)")
+        return array
+
+    def _condition(self, x: Any) -> np.ndarray:
+        return self._array(x, "condition", self.condition_shape)
+
+    def _residual(self, eps: Any, rows: int | None) -> np.ndarray:
+        eps = self._array(eps, "residual", (self.K,))
+        if rows is not None and len(eps) != rows:
+            raise InputError(f"{rows} conditions but {len(eps)} residuals")
+        return eps
+
+    def _run(self, graph: str, feed: dict[str, np.ndarray]) -> list[np.ndarray]:
+        session = self.sessions.get(graph)
+        if session is None:
+            raise InputError(
+                f"the {self.family} family has no {graph}; graphs: {', '.join(self.graphs)}"
+            )
+        return session.run(self._outputs[graph], feed)
+
+    # The interface.
+
+    def log_prob(self, x: Any, eps: Any) -> np.ndarray:
+        r"""Log densities :math:`(B,)` of residuals ``eps`` :math:`(B, K)` given conditions
+        ``x`` :math:`(B, *C)`; :math:`-\infty` outside the support."""
+        x = self._condition(x)
+        return self._run("log_prob", {"condition": x, "residual": self._residual(eps, len(x))})[0]
+
+    def grid_log_prob(self, x: Any, eps: Any) -> np.ndarray:
+        r"""Log densities :math:`(B, G)` of every residual of ``eps`` :math:`(G, K)` under every
+        condition of ``x`` :math:`(B, *C)`, each condition encoded once: the particles of a
+        filter against one measurement, or every pixel of a similarity surface."""
+        x = self._condition(x)
+        eps = self._residual(eps, None)
+        return self._run("grid_log_prob", {"condition": x, "residual": eps})[0]
+
+    def noise(
+        self, batch: int, n: int, seed: int | np.random.Generator | None = None
+    ) -> tuple[np.ndarray, ...]:
+        r"""The family's random inputs for ``n`` samples of ``batch`` conditions, drawn with
+        :func:`numpy.random.default_rng` in the order, shapes and distributions of the
+        manifest (those of the torch model's ``noise``)."""
+        if not self.noise_spec:
+            raise InputError(f"the {self.family} export has no sample graph")
+        for value, what in ((batch, "batch"), (n, "n")):
+            if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
+                raise InputError(f"{what} must be a positive integer, got {value!r}")
+        rng = np.random.default_rng(seed)
+        sizes = {"batch": int(batch), "samples": int(n)}
+        noise = []
+        for spec in self.noise_spec:
+            shape = tuple(sizes.get(s, s) for s in spec["shape"])
+            if spec["distribution"] == "uniform":
+                noise.append(rng.random(shape, dtype=np.float32))
+            else:
+                noise.append(rng.standard_normal(shape, dtype=np.float32))
+        return tuple(noise)
+
+    def sample_from_noise(self, x: Any, *noise: Any) -> np.ndarray:
+        r"""Samples :math:`(B, n, K)` from conditions and given noise (as :meth:`noise` draws
+        it); equal to the torch model's ``sample_from_noise`` on the same arrays."""
+        x = self._condition(x)
+        if len(noise) != len(self.noise_spec):
+            names = ", ".join(spec["name"] for spec in self.noise_spec)
+            raise InputError(f"sample takes {len(self.noise_spec)} noise arrays ({names})")
+        # The first noise array's second axis is the number of samples; all must agree.
+        n = np.shape(noise[0])[1] if np.ndim(noise[0]) >= 2 else 0
+        checked = []
+        for spec, value in zip(self.noise_spec, noise, strict=True):
+            tail = tuple(n if s == "samples" else s for s in spec["shape"][1:])
+            checked.append(self._array(value, spec["name"], tail, rows=len(x)))
+        return self._sample(x, checked)
+
+    def _sample(self, x: np.ndarray, noise: Sequence[np.ndarray]) -> np.ndarray:
+        feed = {"condition": x}
+        for spec, value in zip(self.noise_spec, noise, strict=True):
+            feed[spec["name"]] = value
+        return self._run("sample", feed)[0]
+
+    def sample(self, x: Any, n: int, seed: int | np.random.Generator | None = None) -> np.ndarray:
+        r"""``n`` raw residual samples per condition, :math:`(B, n, K)`, from noise drawn with
+        ``numpy.random.default_rng(seed)``; pass a :class:`numpy.random.Generator` rather than
+        an integer in a loop, since seeding a generator takes longer than a batch-1 sample."""
+        x = self._condition(x)
+        return self._sample(x, self.noise(len(x), n, seed))
+
+    def params(self, x: Any) -> dict[str, np.ndarray]:
+        r"""The Gaussian families' mixture in raw units: ``weight`` :math:`(B, N)`, ``mean``
+        :math:`(B, N, K)`, ``covariance``, ``lower`` (:math:`L`) :math:`(B, N, K, K)`,
+        ``diagonal`` (:math:`d`, with :math:`\Sigma = L \operatorname{diag}(d) L^\top`)
+        :math:`(B, N, K)` and the ``background`` weight :math:`(B,)`."""
+        outputs = self._run("params", {"condition": self._condition(x)})
+        names = [output["name"] for output in self.manifest["graphs"]["params"]["outputs"]]
+        return dict(zip(names, outputs, strict=True))
+
+    def bin_probs(self, x: Any) -> np.ndarray:
+        r"""The discretized family's bin probabilities :math:`(B, N, \dots, N)` over the
+        bounds, row-major."""
+        return self._run("bin_probs", {"condition": self._condition(x)})[0]
