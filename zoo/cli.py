@@ -83,6 +83,24 @@ def data_info(dataset: DatasetArgument, root: RootOption = Path("datasets")) -> 
     console.print(summary_table(resolve_dataset(dataset, root)))
 
 
+@data_app.command("show")
+def data_show(
+    dataset: DatasetArgument,
+    rows: Annotated[int, typer.Option(help="Rows drawn, 1 to 100.")] = 16,
+    out: Annotated[
+        Path | None, typer.Option(help="PNG to write [<name>-<version>-<split>.png].")
+    ] = None,
+    split: Annotated[str, typer.Option(help="train, val or test.")] = "test",
+    root: RootOption = Path("datasets"),
+) -> None:
+    r"""Draw a grid of conditions with their residuals marked, as a PNG."""
+    from zoo.data import resolve_dataset
+    from zoo.data.show import show_dataset
+
+    path = show_dataset(resolve_dataset(dataset, root), out=out, rows=rows, split=split)
+    console.print(f"wrote {path}")
+
+
 @app.command("train")
 def train_command(
     dataset: DatasetArgument,

@@ -92,6 +92,12 @@ class Dataset:
         return np.asarray(bounds["lower"]), np.asarray(bounds["upper"])
 
     @property
+    def label_names(self) -> dict[str, list[str]]:
+        r"""The names of the values of each per-row label (empty where rows have none), e.g.
+        ``{"match_class": ["inlier", "outlier", "multi-peak"], "terrain": [...]}``."""
+        return dict(self.manifest.get("labels") or {})
+
+    @property
     def has_truth(self) -> bool:
         r"""Whether every row stores its true density."""
         return self.manifest["truth"] is not None
@@ -161,20 +167,26 @@ class Split:
         row = index - int(self.offsets[shard])
         return handle["condition"][row], handle["residual"][row]
 
-    def load(self, truth: bool = False) -> dict[str, np.ndarray]:
+    def load(self, truth: bool = False, labels: bool = False) -> dict[str, np.ndarray]:
         r"""The whole split as arrays: ``condition``, ``residual`` and, with ``truth``, the
-        ``truth/`` arrays under their own names."""
-        batches = list(self.batches(truth=truth))
+        ``truth/`` arrays, with ``labels`` the ``labels/`` arrays, under their own names."""
+        batches = list(self.batches(truth=truth, labels=labels))
         return {key: np.concatenate([b[key] for b in batches]) for key in batches[0]}
 
-    def batches(self, truth: bool = False) -> Iterator[dict[str, np.ndarray]]:
+    def batches(
+        self, truth: bool = False, labels: bool = False
+    ) -> Iterator[dict[str, np.ndarray]]:
         r"""One dictionary of arrays per shard, in order."""
         for handle in self._open():
             arrays = {"condition": handle["condition"][()], "residual": handle["residual"][()]}
-            if truth:
-                if "truth" not in handle:
-                    raise InputError(f"{handle.filename} holds no ground truth")
-                arrays.update({key: value[()] for key, value in handle["truth"].items()})
+            for wanted, group, what in (
+                (truth, "truth", "ground truth"),
+                (labels, "labels", "labels"),
+            ):
+                if wanted:
+                    if group not in handle:
+                        raise InputError(f"{handle.filename} holds no {what}")
+                    arrays.update({key: value[()] for key, value in handle[group].items()})
             yield arrays
 
     def close(self) -> None:

@@ -41,6 +41,23 @@ def summary_table(folder: Path) -> Table:
             f"{entry['out_of_bounds_fraction']:.3%} out of bounds"
             + (f", true NLL {nll['mean']:.3f} ± {nll['standard_error']:.3f}" if nll else ""),
         )
+    geometry = manifest.get("geometry")
+    if geometry:
+        table.add_row(
+            "matching",
+            f"{geometry['template_size']} px template in a {geometry['window_size']} px window, "
+            f"surface {geometry['surface_shape'][0]}², re-centred {geometry['recentring']}",
+        )
+    for key, names in (manifest.get("labels") or {}).items():
+        counts = {name: 0 for name in names}
+        for entry in manifest["splits"].values():
+            for name in names:
+                counts[name] += entry["labels"][key][name]
+        total = sum(counts.values())
+        table.add_row(
+            key.replace("_", " "),
+            ", ".join(f"{name} {count / total:.1%}" for name, count in counts.items()),
+        )
     table.add_row("bytes on disk", f"{disk_bytes:,} ({disk_bytes / 2**20:.2f} MiB)")
     table.add_row("recipe hash", manifest["recipe_hash"])
     recipe = manifest["recipe"]

@@ -68,6 +68,7 @@ def make_manifest(
             "residual_min": np.min([info.residual_min for info in shards], axis=0).tolist(),
             "residual_max": np.max([info.residual_max for info in shards], axis=0).tolist(),
             "true_nll": _true_nll(shards, rows),
+            "labels": _label_counts(shards, getattr(source, "label_names", None)),
             "shards": [info.entry() for info in shards],
         }
     lower, upper = source.bounds
@@ -84,10 +85,25 @@ def make_manifest(
         "condition_names": source.condition_names,
         "bounds": {"lower": lower.tolist(), "upper": upper.tolist()},
         "truth": None if source.truth_modes is None else {"modes": source.truth_modes},
+        "labels": getattr(source, "label_names", None),
+        "geometry": getattr(source, "geometry", None),
         "rows": sum(split["rows"] for split in splits.values()),
         "bytes": sum(split["bytes"] for split in splits.values()),
         "splits": splits,
         "recipe": recipe.normalised(),
+    }
+
+
+def _label_counts(
+    shards: list[ShardInfo], names: dict[str, list[str]] | None
+) -> dict[str, dict[str, int]] | None:
+    r"""Rows per value of each label in a split (a TRN dataset's class and terrain mix)."""
+    if names is None:
+        return None
+    totals = {key: np.sum([info.label_counts[key] for info in shards], axis=0) for key in names}
+    return {
+        key: {name: int(count) for name, count in zip(names[key], totals[key], strict=True)}
+        for key in names
     }
 
 

@@ -14,8 +14,9 @@ from typing import Any
 
 from zoo.errors import InputError
 from zoo.sim import DEFAULT_BOUNDS, IMAGE_RANGES, SGEDRanges
+from zoo.trn import TRNConfig
 
-SIMULATOR_SOURCES = ("sged-scalar", "sged-param", "sged-image")
+SIMULATOR_SOURCES = ("sged-scalar", "sged-param", "sged-image", "trn-surface")
 SOURCES = (*SIMULATOR_SOURCES, "import")
 
 TOP_LEVEL_FIELDS = {
@@ -55,12 +56,15 @@ class Recipe:
         seed: Root of every random stream of the build.
         shard_rows: Rows per HDF5 shard (the last shard of a split may hold fewer).
         bounds: Lower and upper residual bound per dimension, or ``None`` for an import
-            recipe that takes them from the data.
+            recipe that takes them from the data. A ``trn-surface`` recipe's bounds are
+            :math:`\pm B` in both dimensions with :math:`2B` an odd number of pixels, by
+            default the whole residual window (:class:`zoo.trn.TRNConfig`).
         splits: Rows per split for simulator sources, ``None`` for ``import``.
         options: The ``[simulator]`` or ``[import]`` table with defaults filled in.
         description: Free text for the dataset card.
         folder: Folder of the recipe file, against which an import path is resolved.
-        data_sha256: Checksum of the imported log, part of the recipe hash.
+        data_sha256: Checksum of the imported log or of the terrain image, part of the recipe
+            hash.
     """
 
     name: str
@@ -140,6 +144,7 @@ def parse_recipe(data: dict[str, Any], folder: Path = Path(".")) -> Recipe:
     if shard_rows < 1:
         raise InputError(f"shard_rows must be at least 1, got {shard_rows}")
     description = _optional(data, "description", str, "")
+    bounds = data.get("bounds")
 
     if source == "import":
         if "simulator" in data or "splits" in data:
@@ -153,14 +158,21 @@ def parse_recipe(data: dict[str, Any], folder: Path = Path(".")) -> Recipe:
     else:
         if "import" in data:
             raise InputError(f"source {source!r} takes no [import] table")
-        K = _required(data, "K", int)
-        options = _simulator_options(source, data.get("simulator", {}), K)
+        K = _optional(data, "K", int, 2) if source == "trn-surface" else _required(data, "K", int)
+        if source == "trn-surface":
+            options, bounds = _trn_options(data.get("simulator", {}), bounds, K)
+        else:
+            options = _simulator_options(source, data.get("simulator", {}), K)
         splits = _splits(data.get("splits"))
     if K is not None and K < 1:
         raise InputError(f"K must be at least 1, got {K}")
-    bounds = data.get("bounds")
     if bounds is None and source != "import":
         bounds = list(DEFAULT_BOUNDS)
+    data_sha256 = None
+    if source == "import":
+        data_sha256 = _file_sha256(options["path"], folder, "residual log")
+    elif source == "trn-surface" and options["image"] is not None:
+        data_sha256 = _file_sha256(options["image"], folder, "terrain image")
     return Recipe(
         name=name,
         version=version,
@@ -173,7 +185,7 @@ def parse_recipe(data: dict[str, Any], folder: Path = Path(".")) -> Recipe:
         options=options,
         description=description,
         folder=folder,
-        data_sha256=_file_sha256(options["path"], folder) if source == "import" else None,
+        data_sha256=data_sha256,
     )
 
 
@@ -246,6 +258,27 @@ def _simulator_options(source: str, table: Any, K: int) -> dict[str, Any]:
     return options
 
 
+def _trn_options(table: Any, bounds: Any, K: int) -> tuple[dict[str, Any], Any]:
+    r"""The ``trn-surface`` settings as plain data, and the bounds they imply or accept."""
+    if K != 2:
+        raise InputError(f"source 'trn-surface' is two-dimensional: K must be 2, got {K}")
+    if not isinstance(table, dict):
+        raise InputError("[simulator] must be a table")
+    try:
+        config = TRNConfig.from_mapping(table)
+        if bounds is not None:
+            lower, upper = _bounds(bounds, K)
+            if len(set(upper)) != 1 or any(low != -upper[0] for low in lower):
+                raise ValueError(
+                    f"source 'trn-surface' needs bounds [-B, B] in both dimensions, got {bounds!r}"
+                )
+            config = dataclasses.replace(config, bound=upper[0])
+    except ValueError as error:
+        raise InputError(str(error)) from None
+    bound = config.residual_bound
+    return config.to_mapping(), [-bound, bound]
+
+
 def _import_options(table: Any, folder: Path) -> dict[str, Any]:
     if not isinstance(table, dict):
         raise InputError("an import recipe needs an [import] table naming the log's path")
@@ -295,7 +328,7 @@ def _bounds(value: Any, K: int | None) -> tuple[tuple[float, ...], tuple[float, 
     return lower, upper
 
 
-def _file_sha256(path: str, folder: Path) -> str:
+def _file_sha256(path: str, folder: Path, what: str) -> str:
     resolved = folder / path
     digest = hashlib.sha256()
     try:
@@ -303,5 +336,5 @@ def _file_sha256(path: str, folder: Path) -> str:
             for block in iter(lambda: file.read(1 << 20), b""):
                 digest.update(block)
     except OSError as error:
-        raise InputError(f"cannot read residual log {resolved}: {error.strerror}") from None
+        raise InputError(f"cannot read {what} {resolved}: {error.strerror}") from None
     return digest.hexdigest()

@@ -34,11 +34,17 @@ class ShardRows:
         residual: Residuals, shape :math:`(N, K)`, float32.
         truth: The true MM-SGED of each row and ``log_prob`` of its residual, or ``None`` where
             the density is unknown (an imported log).
+        labels: Integer labels per row, each :math:`(N,)` int8 (a TRN match's class and
+            terrain), written to the ``labels/`` group, or ``None``.
+        label_names: The name of each value of each label, stored as the ``names`` attribute
+            of its dataset.
     """
 
     condition: np.ndarray
     residual: np.ndarray
     truth: dict[str, np.ndarray] | None = None
+    labels: dict[str, np.ndarray] | None = None
+    label_names: dict[str, list[str]] | None = None
 
 
 @dataclass(frozen=True)
@@ -56,6 +62,7 @@ class ShardInfo:
     out_of_bounds: int
     true_nll_sum: float | None
     true_nll_sum_squares: float | None
+    label_counts: dict[str, list[int]] | None = None
 
     def entry(self) -> dict[str, object]:
         r"""The manifest's entry for this shard."""
@@ -112,6 +119,11 @@ def write_shard(
             group = file.create_group("truth")
             for key, value in rows.truth.items():
                 _dataset(group, key, value, chunk_rows)
+        if rows.labels is not None:
+            group = file.create_group("labels")
+            for key, value in rows.labels.items():
+                _dataset(group, key, value.astype(np.int8), len(value))
+                group[key].attrs["names"] = list(rows.label_names[key])
     os.replace(partial, path)
     return read_shard_info(path)
 
@@ -120,6 +132,12 @@ def read_shard_info(path: Path) -> ShardInfo:
     r"""Summarises a finished shard from its attributes and its bytes on disk."""
     with h5py.File(path, "r") as file:
         attrs = dict(file.attrs)
+        counts = None
+        if "labels" in file:
+            counts = {
+                key: np.bincount(value[()], minlength=len(value.attrs["names"])).tolist()
+                for key, value in file["labels"].items()
+            }
     return ShardInfo(
         file=path.name,
         rows=int(attrs["rows"]),
@@ -132,6 +150,7 @@ def read_shard_info(path: Path) -> ShardInfo:
         out_of_bounds=int(attrs["out_of_bounds"]),
         true_nll_sum=_optional_float(attrs.get("true_nll_sum")),
         true_nll_sum_squares=_optional_float(attrs.get("true_nll_sum_squares")),
+        label_counts=counts,
     )
 
 

@@ -1,7 +1,8 @@
 r"""Row sources: what fills the shards of a recipe, a simulator or an imported residual log."""
 
-__all__ = ["RowSource", "SimulatorRows", "open_source"]
+__all__ = ["RowSource", "SimulatorRows", "SurfaceRows", "open_source"]
 
+import dataclasses
 from typing import Protocol
 
 import numpy as np
@@ -12,11 +13,16 @@ from zoo.data.shards import ShardRows
 from zoo.errors import InputError
 from zoo.sim import ImageConditioned, ParameterConditioned, ScalarConditioned, SGEDRanges
 from zoo.sim.parameter import condition_names
+from zoo.trn import SurfaceSimulator, TRNConfig, read_terrain_image
 
 
 class RowSource(Protocol):
     r"""Fills shards. ``rows`` must depend only on its arguments, so any worker or shard job
-    produces the same bytes."""
+    produces the same bytes.
+
+    A source may also have ``geometry`` (a dictionary the manifest records) and
+    ``label_names`` (the names of its integer labels' values); both default to ``None``.
+    """
 
     K: int
     condition_shape: tuple[int, ...]
@@ -74,16 +80,58 @@ class SimulatorRows:
         return ShardRows(draw.condition, draw.residual, draw.truth)
 
 
-def open_source(recipe: Recipe) -> RowSource:
-    r"""The row source a recipe names; an imported log is read and validated here.
+class SurfaceRows:
+    r"""TRN-style similarity surfaces and their peak errors, labelled by match class and terrain.
+
+    Arguments:
+        recipe: A ``trn-surface`` recipe; its terrain image, if any, is read and checked here.
 
     Raises:
-        InputError: The imported log is unreadable or invalid.
+        ValueError: The terrain image is missing, unreadable, too small, non-finite or constant.
+    """
+
+    truth_modes = None
+    condition_names = None
+
+    def __init__(self, recipe: Recipe) -> None:
+        config = TRNConfig.from_mapping(recipe.options)
+        config = dataclasses.replace(config, bound=recipe.bounds[1][0])
+        image = None
+        if config.image is not None:
+            image = read_terrain_image(recipe.folder / config.image, config.patch_size)
+        self.simulator = SurfaceSimulator(config, image)
+        self.K = 2
+        self.condition_shape = self.simulator.condition_shape
+        self.split_rows = dict(recipe.splits)
+        self.bounds = tuple(np.asarray(b, dtype=np.float32) for b in recipe.bounds)
+        self.geometry = self.simulator.geometry
+        self.label_names = {
+            "match_class": list(self.simulator.class_names),
+            "terrain": list(self.simulator.terrain_names),
+        }
+
+    def rows(self, split: str, start: int, stop: int, seed: np.random.SeedSequence) -> ShardRows:
+        r"""Simulates ``stop - start`` matches from the stream ``seed``."""
+        draw = self.simulator.draw(np.random.default_rng(seed), stop - start)
+        labels = {"match_class": draw.match_class, "terrain": draw.terrain}
+        return ShardRows(
+            draw.condition, draw.residual, labels=labels, label_names=self.label_names
+        )
+
+
+def open_source(recipe: Recipe) -> RowSource:
+    r"""The row source a recipe names; an imported log or a terrain image is read and
+    validated here.
+
+    Raises:
+        InputError: The imported log or terrain image is unreadable or invalid.
             The simulator rejects the recipe's parameters.
     """
     if recipe.source == "import":
         return ImportedRows(recipe)
     try:
+        if recipe.source == "trn-surface":
+            return SurfaceRows(recipe)
         return SimulatorRows(recipe)
     except ValueError as error:
         raise InputError(f"recipe {recipe.identifier}: {error}") from None

@@ -1,0 +1,174 @@
+r"""TRN-style rows: a landmark template matched over a camera window, surface and residual.
+
+References:
+    | Deep Modeling of Non-Gaussian Aleatoric Uncertainty (Acharya et al., 2025)
+    | (Section V: the similarity surface is the condition, the 2-D peak pixel error the residual)
+"""
+
+__all__ = ["SurfaceDraw", "SurfaceSimulator"]
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .camera import capture
+from .config import TRNConfig
+from .image import cut_patches
+from .matching import (
+    CLASSES,
+    MULTI_PEAK_RATIO,
+    OUTLIER_RADIUS,
+    STRONG_PEAK,
+    classify,
+    recentre,
+    refine,
+    second_peak,
+)
+from .ncc import ncc_surface
+from .terrain import TERRAINS, render_terrain
+
+# Rows simulated at a time: a block's map patches, 1.4 MB at P = 84, stay in a 2 MB L2 cache
+# (blocks of 128 run at half the speed). Part of the data's definition: it orders the draws.
+_BLOCK = 48
+
+
+@dataclass
+class SurfaceDraw:
+    r"""Rows of the TRN surface simulator.
+
+    Arguments:
+        condition: Similarity surfaces re-centred on their peaks :math:`(n, S, S)`, float32.
+        residual: True minus matched landmark location :math:`(n, 2)` (row, column), in
+            pixels, float32.
+        match_class: Indices into :data:`zoo.trn.CLASSES` :math:`(n,)`, int8.
+        terrain: Indices into the simulator's ``terrain_names`` :math:`(n,)`, int8.
+    """
+
+    condition: np.ndarray
+    residual: np.ndarray
+    match_class: np.ndarray
+    terrain: np.ndarray
+
+
+class SurfaceSimulator:
+    r"""Simulates terrain-relative navigation matches.
+
+    For each row: a terrain type is drawn by its weight and a map patch rendered (or cut from
+    the user's image); the landmark template is the :math:`T \times T` centre of the map
+    patch; the camera sees the :math:`W \times W` search window of the scene with a sub-pixel
+    true offset :math:`\tau` of the landmark from the window centre, a small rotation and
+    scale error and the camera effects; normalised cross-correlation gives the surface, whose
+    quadric-refined peak :math:`\hat d` is the match. The true placement is
+    :math:`d^* = (W - T) / 2 + \tau`, and the residual is :math:`d^* - \hat d`. The condition
+    is the surface re-centred on its peak (:mod:`zoo.trn.matching`).
+
+    Arguments:
+        config: The settings.
+        image: The user's terrain image (:func:`zoo.trn.read_terrain_image`) when
+            ``config.image`` names one, else ``None``.
+
+    Example:
+        >>> simulator = SurfaceSimulator(TRNConfig())
+        >>> draw = simulator.draw(np.random.default_rng(0), 4)
+        >>> draw.condition.shape, draw.residual.shape
+        ((4, 41, 41), (4, 2))
+    """
+
+    K = 2
+    class_names: tuple[str, ...] = CLASSES
+
+    def __init__(self, config: TRNConfig, image: np.ndarray | None = None) -> None:
+        if (config.image is None) != (image is None):
+            raise ValueError("give the terrain image exactly when the config names one")
+        self.config = config
+        self.image = image
+        C = config.condition_size
+        self.condition_shape = (C, C)
+        if image is None:
+            self.terrain_names = TERRAINS
+            weights = np.array([config.terrain.get(name, 0.0) for name in TERRAINS])
+            self.terrain_weights = weights / weights.sum()
+        else:
+            self.terrain_names = ("image",)
+            self.terrain_weights = np.ones(1)
+            if min(image.shape) < config.patch_size:
+                raise ValueError(
+                    f"terrain image is {image.shape[0]}×{image.shape[1]} pixels, smaller than "
+                    f"the {config.patch_size}×{config.patch_size} map patch a "
+                    f"{config.window_size}-pixel search window needs"
+                )
+
+    def draw(self, rng: np.random.Generator, n: int) -> SurfaceDraw:
+        r"""Draws :math:`n` rows, in blocks of 48.
+
+        Arguments:
+            rng: The random generator, consumed block after block.
+            n: The number of rows.
+        """
+        if n < 1:
+            C = self.condition_shape[0]
+            none = np.zeros(0, dtype=np.int8)
+            return SurfaceDraw(
+                np.zeros((0, C, C), np.float32), np.zeros((0, 2), np.float32), none, none
+            )
+        blocks = [self._block(rng, min(_BLOCK, n - i)) for i in range(0, n, _BLOCK)]
+        keys = SurfaceDraw.__dataclass_fields__
+        return SurfaceDraw(*(np.concatenate([getattr(b, k) for b in blocks]) for k in keys))
+
+    def _patches(
+        self, rng: np.random.Generator, kinds: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        P = self.config.patch_size
+        if self.image is not None:
+            patches = cut_patches(rng, self.image, len(kinds), P)
+            return patches, patches  # an orthophoto does not change: the scene is the map
+        reference = np.empty((len(kinds), P, P), dtype=np.float32)
+        scene = np.empty_like(reference)
+        for kind in np.unique(kinds):
+            rows = np.flatnonzero(kinds == kind)
+            reference[rows], scene[rows] = render_terrain(rng, TERRAINS[kind], len(rows), P)
+        return reference, scene
+
+    def _block(self, rng: np.random.Generator, n: int) -> SurfaceDraw:
+        config = self.config
+        T, W, P = config.template_size, config.window_size, config.patch_size
+        kinds = rng.choice(len(self.terrain_names), n, p=self.terrain_weights).astype(np.int8)
+        reference, scene = self._patches(rng, kinds)
+        offset = rng.uniform(-config.max_offset, config.max_offset, (n, 2))
+        angle = np.radians(rng.uniform(-config.rotation, config.rotation, n))
+        scale = 1 + rng.uniform(-config.scale, config.scale, n)
+        window = capture(rng, scene, W, offset, angle, scale, config.effects)
+        corner = (P - T) // 2
+        template = reference[:, corner : corner + T, corner : corner + T]
+
+        surface = ncc_surface(template, window)
+        condition, peak = recentre(surface, self.condition_shape[0])
+        match = peak + refine(condition)
+        residual = ((W - T) / 2 + offset - match).astype(np.float32)
+        c = self.condition_shape[0] // 2
+        labels = classify(residual, condition[:, c, c], second_peak(surface, peak))
+        return SurfaceDraw(condition, residual, labels, kinds)
+
+    @property
+    def bounds(self) -> tuple[float, float]:
+        r"""The residual bounds :math:`\pm B` in both dimensions."""
+        return -self.config.residual_bound, self.config.residual_bound
+
+    @property
+    def geometry(self) -> dict[str, object]:
+        r"""Template, window and surface sizes, for the manifest."""
+        config = self.config
+        return {
+            "template_size": config.template_size,
+            "window_size": config.window_size,
+            "search_range": config.window_size - config.template_size,
+            "surface_shape": [config.surface_size] * 2,
+            "condition_shape": list(self.condition_shape),
+            "patch_size": config.patch_size,
+            "max_offset": config.max_offset,
+            "recentring": "crop about the integer peak, padded with -1",
+            "residual": "true minus sub-pixel peak location (row, column), pixels",
+            "outlier_radius": OUTLIER_RADIUS,
+            "multi_peak_ratio": MULTI_PEAK_RATIO,
+            "strong_peak": STRONG_PEAK,
+        }
