@@ -30,9 +30,10 @@ class CameraEffects:
         gradient: Largest illumination gradient across the window, in grey levels.
         blur: Standard deviation of the optical Gaussian blur, in pixels.
         noise: Standard deviation of the sensor's read noise, in grey levels.
-        shadow: Probability of cast shadows darkening parts of the window by 20 to 60%.
-        cloud: Probability of clouds occluding 10 to 70% of the window.
-        change: Probability of a content change: a region that is different on the ground.
+        shadow: Probability of cast shadows darkening 13 to 44% of the window by 20 to 60%.
+        cloud: Probability of clouds over 13 to 60% of the window, 60 to 100% opaque.
+        change: Probability of a content change: 17 to 41% of the window is different on the
+            ground.
     """
 
     gain: tuple[float, float] = (0.75, 1.25)
@@ -127,9 +128,10 @@ def _blur(window: np.ndarray, sigma: np.ndarray) -> np.ndarray:
 def _mask(
     rng: np.random.Generator, n: int, size: int, cells: int, level: np.ndarray
 ) -> np.ndarray:
-    r"""Soft blob masks in :math:`[0, 1]`, about ``level`` of the window covered."""
+    r"""Soft blob masks in :math:`[0, 1]` that cover a fraction rising with ``level``: 0.13 of
+    the window at 0.1, 0.28 at 0.3, 0.44 at 0.5, 0.60 at 0.7."""
     field = smooth_field(rng, n, size, cells)
-    # smooth_field has a standard deviation of about 0.33; a 0.1-wide soft edge.
+    # Thresholds in units of 0.33, a little above smooth_field's spread; a 0.1-wide soft edge.
     threshold = F(0.33) * (F(1) - F(2) * level.astype(F))[:, None, None]
     return np.clip((field - threshold) * F(10), 0, 1)
 
@@ -150,8 +152,9 @@ def capture(
     r"""The camera image of the search window, with 8-bit grey levels.
 
     In order: the pose error (:func:`warp`), content change, cast shadows, clouds,
-    illumination (gain, brightness and a gentle gradient), optical blur, read noise and
-    quantisation to 8 bits.
+    illumination (gain, brightness and a gentle gradient), optical blur (skipped below 0.2 px),
+    read noise and quantisation to 8 bits (a camera without read noise is ideal, and not
+    quantised either).
 
     Arguments:
         rng: The random generator.

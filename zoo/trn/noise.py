@@ -47,7 +47,7 @@ def smooth_field(rng: np.random.Generator, n: int, size: int, cells: int) -> np.
         cells: The number of spline spacings across a field.
 
     Returns:
-        Fields :math:`(n, size, size)` of mean about 0 and standard deviation about 0.33.
+        Fields :math:`(n, size, size)` of mean about 0 and standard deviation about 0.28.
     """
     matrix = _spline_matrix(size, cells)
     control = rng.random((n, cells + 3, cells + 3), dtype=np.float32) * 2 - 1

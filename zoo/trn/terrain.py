@@ -69,7 +69,7 @@ class _Grid:
 
 
 def _texture(rng: np.random.Generator, n: int, size: int) -> np.ndarray:
-    r"""Fine ground texture with features of about two pixels, standard deviation about 1."""
+    r"""Fine ground texture with features of about two pixels, standard deviation about 0.8."""
     return smooth_field(rng, n, size, size // 2) * F(3)
 
 
