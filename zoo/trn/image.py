@@ -36,13 +36,8 @@ def read_terrain_image(path: Path, min_size: int = 1) -> np.ndarray:
         if suffix == ".npy":
             array = np.load(path, allow_pickle=False)
         else:
-            try:
-                from PIL import Image
-            except ImportError:
-                raise ValueError(
-                    f"terrain image {path}: reading PNG or TIFF needs Pillow "
-                    "(pip install pillow), or give a .npy array"
-                ) from None
+            from PIL import Image
+
             with Image.open(path) as image:
                 array = np.asarray(image)
     except OSError as error:
