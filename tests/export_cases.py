@@ -1,11 +1,16 @@
 """Tiny trained runs of every family and their exports, built once per test session.
 
-Export traces every graph with the dynamo exporter (seconds each), so the test modules of the
-export, the runtime and the bench share one set of exports through :func:`exports`.
+Export traces every graph with the dynamo exporter (seconds each, in one thread), so the test
+modules of the export, the runtime and the bench share one set of exports through
+:func:`exports`, made by two processes.
 """
 
 import functools
+import multiprocessing
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
+
+import torch
 
 from zoo.data import build_dataset
 from zoo.data.recipe import parse_recipe
@@ -53,6 +58,11 @@ GRAPHS = {
 FAST = TrainConfig(max_epochs=2, batch_size=200, learning_rate=3e-3, warmup_epochs=1)
 
 
+def _export(run, out):
+    torch.set_num_threads(1)
+    return export_run(run, out)
+
+
 @functools.cache
 def _exports(root):
     root = Path(root)
@@ -60,12 +70,16 @@ def _exports(root):
         key: build_dataset(parse_recipe(recipe), root=root / "data", progress=False).folder
         for key, recipe in DATASETS.items()
     }
-    exported = {}
     for case, (dataset, family, options) in CASES.items():
-        run = root / "runs" / case
-        train(folders[dataset], family, out=run, config=FAST, hyperparameters=options,
-              progress=False)  # fmt: skip
-        exported[case] = export_run(run, root / "export" / case)
+        train(folders[dataset], family, out=root / "runs" / case, config=FAST,
+              hyperparameters=options, progress=False)  # fmt: skip
+    context = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(2, mp_context=context) as pool:
+        futures = {
+            case: pool.submit(_export, root / "runs" / case, root / "export" / case)
+            for case in CASES
+        }
+        exported = {case: future.result() for case, future in futures.items()}
     return folders, exported
 
 

@@ -17,6 +17,7 @@ from zoo.errors import InputError
 from zoo.export import ParityError, export_run
 from zoo.export import exporter as exporting
 from zoo.export.parity import TOLERANCE
+from zoo.export.rewrite import expand_two_sided_broadcasts
 from zoo.export.test_data import read_test_data
 from zoo.runtime import check_manifest
 
@@ -146,3 +147,28 @@ def test_reexport_replaces_and_bad_input_is_refused(exported, tmp_path, capsys):
         assert run(argv) == 2
         err = capsys.readouterr().err.strip()
         assert err.startswith("error: ") and "\n" not in err and message in err
+
+
+def _graph(a_shape, b_shape):
+    helper, TensorProto = onnx.helper, onnx.TensorProto
+    inputs = [
+        helper.make_tensor_value_info(name, TensorProto.FLOAT, shape)
+        for name, shape in (("a", a_shape), ("b", b_shape))
+    ]
+    output = helper.make_tensor_value_info("y", TensorProto.FLOAT, None)
+    graph = helper.make_graph([helper.make_node("Sub", ["a", "b"], ["y"])], "g", inputs, [output])
+    return helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
+
+
+def test_two_sided_broadcasts_are_expanded_and_values_unchanged():
+    model, count = expand_two_sided_broadcasts(_graph(["grid", 1, 2], ["batch", 1, 3, 2]))
+    assert count == 1 and [n.op_type for n in model.graph.node] == ["Shape", "Expand", "Sub"]
+    onnx.checker.check_model(model, full_check=True)
+    session = ort.InferenceSession(model.SerializeToString())
+    rng = np.random.default_rng(0)
+    for grid, batch in [(5, 4), (1, 4), (5, 1), (1, 1)]:
+        a = rng.normal(size=(grid, 1, 2)).astype(np.float32)
+        b = rng.normal(size=(batch, 1, 3, 2)).astype(np.float32)
+        np.testing.assert_array_equal(session.run(None, {"a": a, "b": b})[0], a - b)
+    _, count = expand_two_sided_broadcasts(_graph(["batch", 3, 2], ["batch", 1, 2]))
+    assert count == 0

@@ -136,18 +136,25 @@ model = zoo.runtime.DensityModel.load(sys.argv[1])
 x = np.zeros((3, *model.condition_shape), np.float32)
 eps = np.zeros((3, model.K), np.float32)
 print(model.log_prob(x, eps).shape, model.sample(x, 4, seed=0).shape)
+from zoo.bench import bench
+
+print(bench(sys.argv[1], seconds=0.001)["torch_skipped"])
 heavy = sorted(k for k in sys.modules if k.split(".")[0] in {"torch", "onnx"})
 print("heavy:", heavy)
 """
 
 
-def test_the_runtime_needs_neither_torch_nor_onnx(built):
+def test_the_runtime_and_bench_need_neither_torch_nor_onnx(built):
     folder = built[1]["gmm"].folder
     result = subprocess.run(
         [sys.executable, "-c", BLOCKED, str(folder)], capture_output=True, text=True, timeout=60
     )
     assert result.returncode == 0, result.stderr
-    assert result.stdout.splitlines() == ["(3,) (3, 4, 2)", "heavy: []"]
+    assert result.stdout.splitlines() == [
+        "(3,) (3, 4, 2)",
+        "torch is not installed",
+        "heavy: []",
+    ]
 
 
 def _one_line(error):
@@ -243,6 +250,13 @@ def test_bad_export_folders_are_refused(built, tmp_path):
         DensityModel.load(folder)
 
 
+def _graph(manifest, name, **change):
+    return {
+        **manifest,
+        "graphs": {**manifest["graphs"], name: {**manifest["graphs"][name], **change}},
+    }
+
+
 def test_manifest_schema(built):
     manifest = built[1]["discretized"].manifest
     check_manifest(manifest)
@@ -259,6 +273,7 @@ def test_manifest_schema(built):
         {"name": "v", "distribution": "uniform", "shape": ["batch", "samples", 2]},
     ]
     assert manifest["bounds"] == {"lower": [-4.0, -4.0], "upper": [4.0, 4.0]}
+    assert DensityModel.load(built[1]["discretized"].folder).support == "bounds"
     assert manifest["hyperparameters"]["bins"] == 16
     assert manifest["dataset"]["identifier"] == "tiny-k2@1.0.0"
     assert set(manifest["producer"]) >= {"aleatoric-zoo", "torch", "onnx", "onnxruntime"}
@@ -273,6 +288,8 @@ def test_manifest_schema(built):
             {**manifest, "graphs": {**manifest["graphs"], "log_prob": {"file": "x.onnx"}}},
             "graph 'log_prob' needs",
         ),
+        (_graph(manifest, "log_prob", file="../../elsewhere.onnx"), "not an .onnx file of"),
+        (_graph(manifest, "sample", noise=[{"name": "u"}]), "neither uniform nor normal"),
     ]:
         with pytest.raises(InputError, match=message):
             check_manifest(broken)

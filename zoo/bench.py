@@ -12,7 +12,6 @@ __all__ = ["FRAME_SAMPLES", "FRAME_SURFACES", "SURFACE", "TARGETS", "bench", "be
 
 import contextlib
 import hashlib
-import importlib.util
 import os
 import platform
 from collections.abc import Callable, Iterator
@@ -24,6 +23,7 @@ import onnxruntime as ort
 from rich.table import Table
 
 import zoo
+from zoo.errors import InputError
 from zoo.runtime import DensityModel, timings
 
 BENCH_FORMAT = "aleatoric-zoo/bench/1"
@@ -45,19 +45,22 @@ r"""Batch-1 ``log_prob`` latency of the gaussian, gmm and flow families on vecto
 
 def _torch_model(manifest: dict[str, Any]) -> tuple[Any, str]:
     r"""The torch model an export came from, or None and why not."""
-    if importlib.util.find_spec("torch") is None:
-        return None, "torch is not installed"
-    run = Path(manifest.get("run", {}).get("folder", ""))
-    weights = run / "model.safetensors"
-    if not weights.is_file():
-        return None, f"the run folder {run} is not here"
+    folder = manifest.get("run", {}).get("folder")
+    weights = Path(folder) / "model.safetensors" if folder else None
+    if weights is None or not weights.is_file():
+        return None, f"the run folder {folder} is not here"
     if hashlib.sha256(weights.read_bytes()).hexdigest() != manifest["run"].get("model_sha256"):
-        return None, f"the weights in {run} changed since the export"
-    import torch
+        return None, f"the weights in {folder} changed since the export"
+    try:
+        import torch
 
-    from zoo.checkpoint import load_model
-
-    return load_model(run), f"torch {torch.__version__} eager"
+        from zoo.checkpoint import load_model
+    except ImportError:
+        return None, "torch is not installed"
+    try:
+        return load_model(Path(folder)), f"torch {torch.__version__} eager"
+    except InputError as error:
+        return None, f"the run folder cannot be loaded: {error}"
 
 
 @contextlib.contextmanager

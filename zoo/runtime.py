@@ -67,8 +67,20 @@ def check_manifest(manifest: Any, where: str = MANIFEST) -> None:
     for name, graph in graphs.items():
         if not isinstance(graph, dict) or any(key not in graph for key in _GRAPH_KEYS):
             fail(f"graph {name!r} needs {', '.join(_GRAPH_KEYS)}")
-        if name == "sample" and "noise" not in graph:
-            fail("the sample graph lists no noise")
+        file = graph["file"]
+        # A file of the folder itself: a manifest cannot point elsewhere on the disk.
+        if not isinstance(file, str) or Path(file).name != file or not file.endswith(".onnx"):
+            fail(f"graph {name!r} has file {file!r}, not an .onnx file of the folder")
+        if name == "sample":
+            noise = graph.get("noise")
+            if not isinstance(noise, list) or not noise:
+                fail("the sample graph lists no noise")
+            for spec in noise:
+                if not isinstance(spec, dict) or spec.get("distribution") not in (
+                    "uniform",
+                    "normal",
+                ):
+                    fail(f"noise {spec!r} is neither uniform nor normal")
 
 
 def _read_manifest(folder: Path) -> dict[str, Any]:
@@ -145,6 +157,8 @@ class DensityModel:
         self.condition_shape: tuple[int, ...] = tuple(manifest["condition_shape"])
         self.lower = np.asarray(manifest["bounds"]["lower"], dtype=np.float32)
         self.upper = np.asarray(manifest["bounds"]["upper"], dtype=np.float32)
+        # "bounds" where the density is zero outside the residual bounds, else "real".
+        self.support: str = manifest.get("support", "real")
         self.noise_spec: list[dict[str, Any]] = (
             manifest["graphs"].get("sample", {}).get("noise", [])
         )

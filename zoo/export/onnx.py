@@ -3,6 +3,7 @@ r"""Tracing one graph to a self-contained ONNX file with the dynamo exporter."""
 __all__ = ["OPSET", "export_graph"]
 
 import contextlib
+import io
 import logging
 import warnings
 from collections.abc import Iterator, Mapping
@@ -12,6 +13,7 @@ import onnx
 import torch
 from torch import Tensor
 
+from zoo.export.rewrite import expand_two_sided_broadcasts
 from zoo.export.wrappers import GraphSpec
 
 OPSET = 18
@@ -27,7 +29,7 @@ def _quiet() -> Iterator[None]:
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            with contextlib.redirect_stdout(None):
+            with contextlib.redirect_stdout(io.StringIO()):
                 yield
     finally:
         logger.setLevel(level)
@@ -37,6 +39,9 @@ def export_graph(
     spec: GraphSpec, example: tuple[Tensor, ...], path: Path, metadata: Mapping[str, str]
 ) -> onnx.ModelProto:
     r"""Exports a graph to ``path``, one file with its weights inside, and checks it.
+
+    The graph is rewritten by :func:`~zoo.export.rewrite.expand_two_sided_broadcasts`, which
+    changes no value.
 
     Arguments:
         spec: The graph: its wrapper and its inputs' and outputs' names and shapes.
@@ -66,7 +71,7 @@ def export_graph(
             optimize=True,
             verbose=False,
         )
-    model = program.model_proto
+    model, _ = expand_two_sided_broadcasts(program.model_proto)
     onnx.helper.set_model_props(model, dict(metadata))
     model.doc_string = f"aleatoric-zoo {spec.name} graph"
     onnx.checker.check_model(model, full_check=True)
