@@ -194,7 +194,7 @@ def test_hyperparameters_rebuild_the_model(K):
         torch.testing.assert_close(copy.log_prob(x, eps), m.log_prob(x, eps))
 
 
-def test_pixel_shuffle_matches_torch_in_2d_and_interleaves_in_1d():
+def test_pixel_shuffle_moves_each_channel_to_its_sub_cell():
     from zoo.models.discretized import pixel_shuffle
 
     x = torch.randn(3, 8, 5, 6)
@@ -202,4 +202,10 @@ def test_pixel_shuffle_matches_torch_in_2d_and_interleaves_in_1d():
     line = torch.arange(12.0).reshape(1, 4, 3)  # channels (c, r) = (2, 2), length 3
     assert pixel_shuffle(line, 1).tolist() == [[[0, 3, 1, 4, 2, 5], [6, 9, 7, 10, 8, 11]]]
     cube = torch.randn(2, 16, 3, 4, 5)
-    assert pixel_shuffle(cube, 3).shape == (2, 2, 6, 8, 10)
+    shuffled = pixel_shuffle(cube, 3)
+    assert shuffled.shape == (2, 2, 6, 8, 10)
+    # Channel c * 8 + 4 a + 2 b + d of cell (i, j, k) lands in sub-cell (2i + a, 2j + b, 2k + d).
+    for c, a, b, d in [(0, 0, 0, 0), (1, 1, 0, 1), (0, 0, 1, 1), (1, 1, 1, 0)]:
+        torch.testing.assert_close(
+            shuffled[:, c, a::2, b::2, d::2], cube[:, c * 8 + 4 * a + 2 * b + d]
+        )

@@ -29,6 +29,10 @@ _COARSE_CHANNELS = 64
 def pixel_shuffle(x: Tensor, K: int) -> Tensor:
     r"""Rearranges :math:`(B, C 2^K, S_1, \dots, S_K)` into :math:`(B, C, 2 S_1, \dots, 2 S_K)`:
     the :math:`K`-dimensional form of :class:`torch.nn.PixelShuffle` with factor 2."""
+    if K == 2:
+        # The same rearrangement; it exports as one ONNX DepthToSpace, which onnxruntime runs
+        # faster than the reshape-permute-reshape below.
+        return nn.functional.pixel_shuffle(x, 2)
     batch, channels, *size = x.shape
     x = x.reshape(batch, channels // 2**K, *(2,) * K, *size)
     order = [0, 1, *(axis for k in range(K) for axis in (2 + K + k, 2 + k))]
