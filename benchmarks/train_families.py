@@ -32,18 +32,19 @@ from zoo.train import TrainConfig, TrainingDiverged, train
 RECIPES = Path(__file__).parent.parent / "datasets"
 
 # (family, K) -> (optimisation settings, family hyper-parameters). The epochs are what fits the
-# 15-minute budget on one core; the discretized decoder at K = 2 costs about 30 s an epoch.
+# 15-minute budget on one core (the discretized decoder at K = 2 costs about 30 s an epoch); the
+# gmm runs its whole cosine schedule, which gave it a lower gap than stopping early.
 SETTINGS: dict[tuple[str, int], tuple[dict[str, Any], dict[str, Any]]] = {
     ("fixed-gaussian", 1): ({}, {}),
     ("fixed-gaussian", 2): ({}, {}),
     ("gaussian", 1): ({"max_epochs": 200}, {}),
     ("gaussian", 2): ({"max_epochs": 200}, {}),
-    ("gmm", 1): ({"max_epochs": 400}, {"components": 16}),
-    ("gmm", 2): ({"max_epochs": 400}, {"components": 16}),
+    ("gmm", 1): ({"max_epochs": 300, "patience": 300}, {"components": 16}),
+    ("gmm", 2): ({"max_epochs": 300, "patience": 300}, {"components": 16}),
     ("discretized", 1): ({"max_epochs": 100}, {}),
-    ("discretized", 2): ({"max_epochs": 30, "patience": 5}, {}),
+    ("discretized", 2): ({"max_epochs": 25, "patience": 5}, {}),
     ("flow", 1): ({"max_epochs": 150}, {}),
-    ("flow", 2): ({"max_epochs": 150}, {}),
+    ("flow", 2): ({"max_epochs": 100}, {}),
 }
 
 

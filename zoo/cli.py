@@ -111,7 +111,9 @@ def train_command(
     resume: Annotated[bool, typer.Option(help="Continue the run in --out.")] = False,
     batch_size: Annotated[int, typer.Option(help="Rows per global batch.")] = 512,
     learning_rate: Annotated[float, typer.Option(help="Peak AdamW learning rate.")] = 1e-3,
-    patience: Annotated[int, typer.Option(help="Early-stopping patience (epochs).")] = 12,
+    patience: Annotated[
+        int, typer.Option(help="Early-stopping patience (epochs, in the second half).")
+    ] = 20,
     width: Annotated[int | None, typer.Option(help="Encoder width.")] = None,
     depth: Annotated[int | None, typer.Option(help="Encoder depth.")] = None,
     components: Annotated[int | None, typer.Option(help="gmm: Gaussian components.")] = None,
