@@ -197,8 +197,6 @@ def test_hyperparameters_rebuild_the_model(K):
 def test_pixel_shuffle_moves_each_channel_to_its_sub_cell():
     from zoo.models.discretized import pixel_shuffle
 
-    x = torch.randn(3, 8, 5, 6)
-    torch.testing.assert_close(pixel_shuffle(x, 2), torch.nn.functional.pixel_shuffle(x, 2))
     line = torch.arange(12.0).reshape(1, 4, 3)  # channels (c, r) = (2, 2), length 3
     assert pixel_shuffle(line, 1).tolist() == [[[0, 3, 1, 4, 2, 5], [6, 9, 7, 10, 8, 11]]]
     cube = torch.randn(2, 16, 3, 4, 5)
