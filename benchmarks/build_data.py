@@ -8,8 +8,6 @@ End to end: drawing, HDF5 writing with gzip, checksums, manifest and card, timed
 
 import argparse
 import json
-import os
-import platform
 import tempfile
 import time
 from pathlib import Path
@@ -21,6 +19,7 @@ from rich.table import Table
 
 from zoo.data import build_dataset
 from zoo.data.recipe import parse_recipe
+from zoo.machine import describe_machine
 
 CASES = [
     # (label, source, K, train rows, shard rows, simulator options)
@@ -36,19 +35,8 @@ TARGETS = {"sged-scalar": 200_000, "sged-param": 200_000, "sged-image": 20_000}
 
 
 def machine() -> dict:
-    cpu = platform.processor()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
     return {
-        "cpu": cpu,
-        "cores": os.cpu_count(),
-        "platform": platform.platform(),
-        "python": platform.python_version(),
+        **describe_machine(),
         "numpy": np.__version__,
         "h5py": h5py.__version__,
         "hdf5": h5py.version.hdf5_version,

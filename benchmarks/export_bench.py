@@ -16,7 +16,6 @@ import argparse
 import hashlib
 import json
 import os
-import platform
 import time
 from importlib.metadata import version
 from pathlib import Path
@@ -30,6 +29,7 @@ from zoo.bench import bench, bench_table
 from zoo.checkpoint import CONFIG, MODEL
 from zoo.data import build_dataset, load_recipe
 from zoo.export import export_run
+from zoo.machine import describe_machine
 from zoo.models import FAMILIES
 from zoo.train import TrainConfig, train
 
@@ -37,19 +37,8 @@ RECIPES = Path(__file__).parent.parent / "datasets"
 
 
 def machine() -> dict:
-    cpu = platform.processor()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
     return {
-        "cpu": cpu,
-        "cores": os.cpu_count(),
-        "platform": platform.platform(),
-        "python": platform.python_version(),
+        **describe_machine(),
         "numpy": np.__version__,
         "torch": torch.__version__,
         "onnx": version("onnx"),

@@ -13,8 +13,6 @@ reported time is what one core takes. With --seeds N every family is also traine
 import argparse
 import json
 import multiprocessing
-import os
-import platform
 import time
 from pathlib import Path
 from typing import Any
@@ -26,6 +24,7 @@ from rich.table import Table
 
 from zoo.data import build_dataset, load_recipe
 from zoo.evaluate import evaluate_run
+from zoo.machine import describe_machine
 from zoo.models import FAMILIES
 from zoo.train import TrainConfig, TrainingDiverged, train
 
@@ -148,18 +147,11 @@ def summarise(done: list[dict], datasets: list[str], families: list[str]) -> lis
 
 
 def machine(jobs: int) -> dict:
-    cpu = platform.processor()
-    for line in Path("/proc/cpuinfo").read_text().splitlines():
-        if line.startswith("model name"):
-            cpu = line.split(":", 1)[1].strip()
-            break
     return {
-        "cpu": cpu,
-        "cores": os.cpu_count(),
+        **describe_machine(),
         "torch": torch.__version__,
         "threads_per_training": 1,
         "trainings_at_once": jobs,
-        "python": platform.python_version(),
     }
 
 

@@ -15,7 +15,6 @@ benchmarks/results/trn_surfaces.json.
 import argparse
 import json
 import os
-import platform
 import resource
 import tempfile
 import time
@@ -29,6 +28,7 @@ from rich.table import Table
 
 from zoo.data import Dataset, build_dataset
 from zoo.data.recipe import parse_recipe
+from zoo.machine import describe_machine
 from zoo.trn import SurfaceSimulator, TRNConfig, ncc_surface, recentre, refine
 from zoo.trn.camera import capture
 from zoo.trn.matching import classify, second_peak
@@ -39,20 +39,9 @@ TARGET_SPEEDUP = 1.8
 
 
 def machine() -> dict:
-    cpu = platform.processor()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
     return {
-        "cpu": cpu,
-        "cores": os.cpu_count(),
+        **describe_machine(),
         "load_average": list(os.getloadavg()),
-        "platform": platform.platform(),
-        "python": platform.python_version(),
         "numpy": np.__version__,
         "scipy": scipy.__version__,
         "h5py": h5py.__version__,

@@ -12,8 +12,6 @@ __all__ = ["FRAME_SAMPLES", "FRAME_SURFACES", "SURFACE", "TARGETS", "bench", "be
 
 import contextlib
 import hashlib
-import os
-import platform
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -24,6 +22,7 @@ from rich.table import Table
 
 import zoo
 from zoo.errors import InputError
+from zoo.machine import describe_machine
 from zoo.runtime import DensityModel, timings
 
 BENCH_FORMAT = "aleatoric-zoo/bench/1"
@@ -139,18 +138,6 @@ def _latency(times: np.ndarray) -> dict[str, float]:
     }
 
 
-def _machine() -> dict[str, Any]:
-    cpu = platform.processor()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return {"cpu": cpu, "cores": os.cpu_count(), "platform": platform.platform()}
-
-
 def bench(
     export: str | Path, threads: int = 1, torch_eager: bool = True, seconds: float = 0.5
 ) -> dict[str, Any]:
@@ -185,7 +172,7 @@ def bench(
         "aleatoric-zoo": zoo.__version__,
         "torch": torch_note if network is not None else None,
         "torch_skipped": None if network is not None else torch_note,
-        "machine": _machine(),
+        "machine": describe_machine(),
         "graphs": graphs,
         "trn_frame": frames,
     }
