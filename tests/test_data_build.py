@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from zoo.data import Dataset, build_dataset, load_recipe
-from zoo.data.shards import sha256_file
 from zoo.errors import ChecksumError, InputError
+from zoo.files import sha256_file
 from zoo.sim import MMSGED
 
 SOURCES = [

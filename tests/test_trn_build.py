@@ -11,8 +11,8 @@ from PIL import Image
 
 from zoo.cli import run
 from zoo.data import Dataset, build_dataset, load_recipe
-from zoo.data.shards import sha256_file
 from zoo.errors import InputError
+from zoo.files import sha256_file
 from zoo.trn import CLASSES, TERRAINS
 
 TINY = Path(__file__).parent.parent / "datasets" / "trn-tiny.toml"

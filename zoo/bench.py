@@ -11,7 +11,6 @@ without torch, it is left out.
 __all__ = ["FRAME_SAMPLES", "FRAME_SURFACES", "SURFACE", "TARGETS", "bench", "bench_table"]
 
 import contextlib
-import hashlib
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -22,6 +21,7 @@ from rich.table import Table
 
 import zoo
 from zoo.errors import InputError
+from zoo.files import sha256_file
 from zoo.machine import describe_machine
 from zoo.runtime import DensityModel, timings
 
@@ -48,7 +48,7 @@ def _torch_model(manifest: dict[str, Any]) -> tuple[Any, str]:
     weights = Path(folder) / "model.safetensors" if folder else None
     if weights is None or not weights.is_file():
         return None, f"the run folder {folder} is not here"
-    if hashlib.sha256(weights.read_bytes()).hexdigest() != manifest["run"].get("model_sha256"):
+    if sha256_file(weights) != manifest["run"].get("model_sha256"):
         return None, f"the weights in {folder} changed since the export"
     try:
         import torch

@@ -1,7 +1,9 @@
-r"""Atomic file writes: a reader sees the old file or the whole new one, never half."""
+r"""Files: atomic writes (a reader sees the old file or the whole new one, never half) and
+their checksums."""
 
-__all__ = ["partial_path", "write_json"]
+__all__ = ["partial_path", "sha256_file", "write_json"]
 
+import hashlib
 import json
 import os
 from pathlib import Path
@@ -18,3 +20,12 @@ def write_json(path: Path, data: dict[str, Any]) -> None:
     partial = partial_path(path)
     partial.write_text(json.dumps(data, indent=2) + "\n")
     os.replace(partial, path)
+
+
+def sha256_file(path: Path) -> str:
+    r"""Hex sha256 of a file, read in 1 MiB blocks."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as file:
+        for block in iter(lambda: file.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()

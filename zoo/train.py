@@ -34,8 +34,8 @@ from zoo.checkpoint import (
     save_state,
 )
 from zoo.data import Dataset
-from zoo.data.shards import sha256_file
 from zoo.errors import InputError
+from zoo.files import sha256_file
 from zoo.models import DataSpec, DensityModel, family_class
 
 LOG = "train_log.jsonl"

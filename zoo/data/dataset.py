@@ -12,8 +12,8 @@ import numpy as np
 
 from zoo.data.manifest import read_manifest
 from zoo.data.recipe import SPLITS
-from zoo.data.shards import sha256_file
 from zoo.errors import ChecksumError, InputError
+from zoo.files import sha256_file
 
 
 def resolve_dataset(ref: str | Path, root: Path = Path("datasets")) -> Path:

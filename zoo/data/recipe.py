@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from zoo.errors import InputError
+from zoo.files import sha256_file
 from zoo.sim import DEFAULT_BOUNDS, IMAGE_RANGES, SGEDRanges
 from zoo.trn import TRNConfig
 
@@ -330,11 +331,7 @@ def _bounds(value: Any, K: int | None) -> tuple[tuple[float, ...], tuple[float, 
 
 def _file_sha256(path: str, folder: Path, what: str) -> str:
     resolved = folder / path
-    digest = hashlib.sha256()
     try:
-        with open(resolved, "rb") as file:
-            for block in iter(lambda: file.read(1 << 20), b""):
-                digest.update(block)
+        return sha256_file(resolved)
     except OSError as error:
         raise InputError(f"cannot read {what} {resolved}: {error.strerror}") from None
-    return digest.hexdigest()

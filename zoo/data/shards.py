@@ -5,11 +5,9 @@ __all__ = [
     "ShardInfo",
     "ShardRows",
     "read_shard_info",
-    "sha256_file",
     "write_shard",
 ]
 
-import hashlib
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,7 +15,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from zoo.files import partial_path
+from zoo.files import partial_path, sha256_file
 
 SCHEMA_VERSION = 1
 CHUNK_BYTES = 1 << 18
@@ -67,15 +65,6 @@ class ShardInfo:
     def entry(self) -> dict[str, object]:
         r"""The manifest's entry for this shard."""
         return {"file": self.file, "rows": self.rows, "sha256": self.sha256, "bytes": self.bytes}
-
-
-def sha256_file(path: Path) -> str:
-    r"""Hex sha256 of a file, read in 1 MiB blocks."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as file:
-        for block in iter(lambda: file.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def write_shard(

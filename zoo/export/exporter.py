@@ -9,7 +9,6 @@ export folder with a manifest always holds graphs that reproduce their model.
 __all__ = ["ExportResult", "export_run"]
 
 import copy
-import hashlib
 import json
 import os
 import shutil
@@ -41,7 +40,7 @@ from zoo.export.parity import (
 )
 from zoo.export.test_data import TEST_DATA, write_test_data
 from zoo.export.wrappers import GraphSpec, graph_specs
-from zoo.files import write_json
+from zoo.files import sha256_file, write_json
 from zoo.models import DensityModel
 
 TEST_ROWS = 8
@@ -54,10 +53,6 @@ class ExportResult:
 
     folder: Path
     manifest: dict[str, Any]
-
-
-def _sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 def _example(model: DensityModel, spec: GraphSpec) -> tuple[torch.Tensor, ...]:
@@ -162,7 +157,7 @@ def _export_graph(
     )
     return graph_entry(
         spec,
-        _sha256(path),
+        sha256_file(path),
         path.stat().st_size,
         f"{spec.name}/{TEST_DATA}",
         parity,
@@ -189,7 +184,7 @@ def export_run(run: Path, out: Path | None = None) -> ExportResult:
     config = load_config(run)
     model = load_model(run)
     out = Path(out) if out is not None else Path("export") / config["model_id"]
-    entry = model_entry(model, config, run, _sha256(run / MODEL), OPSET)
+    entry = model_entry(model, config, run, sha256_file(run / MODEL), OPSET)
     # The float64 twin is the reference that parity judges both float32 evaluations by.
     references = {spec.name: spec for spec in graph_specs(copy.deepcopy(model).double())}
     partial = _prepare(out)
