@@ -1,11 +1,12 @@
-"""Seconds per training epoch of every family on one thread, and the training time they project.
+"""Seconds per training epoch of every family, and the training time they project.
 
 Trains each family for a few epochs on each dataset, one training at a time, and reads the
 seconds of every epoch after the first from its train log; multiplies the median by the epochs
 of `train_families.SETTINGS` to project the time of the benchmark's full training on a quiet
-core. Prints a table and writes benchmarks/results/epoch_seconds.json.
+machine with --threads threads (1 by default: one core; 2 is the issue's budget of two cores).
+Prints a table and writes benchmarks/results/epoch_seconds.json (or --json).
 
-    python benchmarks/epoch_seconds.py [--datasets scalar-k1 scalar-k2] [--epochs 3]
+    python benchmarks/epoch_seconds.py [--datasets scalar-k1 scalar-k2] [--epochs 3] [--threads 1]
 """
 
 import argparse
@@ -31,10 +32,11 @@ def main() -> None:
         "--families", nargs="+", default=[f for f in FAMILIES if f != "fixed-gaussian"]
     )
     parser.add_argument("--epochs", type=int, default=3)
+    parser.add_argument("--threads", type=int, default=1, help="torch threads of each training")
     parser.add_argument("--root", type=Path, default=Path("datasets"))
     parser.add_argument("--json", type=Path, default=Path("benchmarks/results/epoch_seconds.json"))
     args = parser.parse_args()
-    torch.set_num_threads(1)
+    torch.set_num_threads(args.threads)
 
     results = []
     for name in args.datasets:
@@ -64,8 +66,10 @@ def main() -> None:
                 }
             )
     args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps({"machine": machine(1), "results": results}, indent=2))
-    table = Table(title="seconds per epoch, one thread")
+    args.json.write_text(
+        json.dumps({"machine": machine(1, args.threads), "results": results}, indent=2)
+    )
+    table = Table(title=f"seconds per epoch, {args.threads} thread(s)")
     for column in ("dataset", "family", "s / epoch", "epochs", "projected"):
         table.add_column(column, justify="left" if column in ("dataset", "family") else "right")
     for row in results:

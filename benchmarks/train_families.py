@@ -4,10 +4,13 @@ Builds each dataset from its committed recipe if it is not built yet, trains eve
 `zoo.train.train` and the settings of SETTINGS below, scores it with `zoo.evaluate.evaluate_run`
 on the test split, prints a table and writes benchmarks/results/train_families.json. Each
 training runs in its own process on one thread; `--jobs 2` runs two at once, one per core, so a
-reported time is what one core takes. With --seeds N every family is also trained with seeds
-1..N-1, with the same settings, to count runs whose loss became non-finite.
+reported time is what one core takes. `--seeds` lists the seeds to train, with the same
+settings, to count runs whose loss became non-finite; seed 0 is the one evaluated. A run merges
+into the JSON: it replaces the rows of the datasets and families it trains, and adds its seeds
+to a row's earlier ones where the settings are the same, so the NaN count can grow in parts.
 
     python benchmarks/train_families.py [--datasets scalar-k1 scalar-k2] [--families gmm flow]
+    python benchmarks/train_families.py --families gmm --seeds 1 2 3 4
 """
 
 import argparse
@@ -77,7 +80,6 @@ def run_one(task: dict[str, Any]) -> dict[str, Any]:
         "diverged": False,
         "train_seconds": seconds,
         "epochs": result.epochs,
-        "settings": {"training": overrides, "hyperparameters": hyperparameters},
         "metrics": metrics,
     }
 
@@ -86,7 +88,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--datasets", nargs="+", default=["scalar-k1", "scalar-k2"])
     parser.add_argument("--families", nargs="+", default=list(FAMILIES))
-    parser.add_argument("--seeds", type=int, default=1, help="seeds per family for the NaN count")
+    parser.add_argument(
+        "--seeds", type=int, nargs="+", default=[0], help="seeds for the NaN count; 0 is scored"
+    )
     parser.add_argument("--jobs", type=int, default=2, help="trainings at once, one core each")
     parser.add_argument("--root", type=Path, default=Path("datasets"))
     parser.add_argument("--runs", type=Path, default=Path("benchmarks/runs"))
@@ -100,7 +104,7 @@ def main() -> None:
         folder = dataset_folder(name, args.root)
         K = load_recipe(RECIPES / f"{name}.toml").K
         for family in args.families:
-            for seed in range(args.seeds):
+            for seed in args.seeds:
                 tasks.append(
                     {
                         "dataset": name,
@@ -120,37 +124,59 @@ def main() -> None:
         for outcome in pool.imap_unordered(run_one, tasks):
             done.append(outcome)
             progress.advance(bar)
-    results = summarise(done, args.datasets, args.families)
+    earlier = json.loads(args.json.read_text())["results"] if args.json.exists() else []
+    results = merge(earlier, summarise(done, machine(args.jobs)))
     args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps({"machine": machine(args.jobs), "results": results}, indent=2))
+    args.json.write_text(json.dumps({"results": results}, indent=2))
     print_table(results)
 
 
-def summarise(done: list[dict], datasets: list[str], families: list[str]) -> list[dict]:
-    r"""One row per dataset and family: seed 0's metrics and the count of diverged seeds."""
+def summarise(done: list[dict], machine: dict) -> list[dict]:
+    r"""One row per dataset and family trained: the seeds, those that diverged and, where seed
+    0 was trained and did not diverge, its time, epochs and metrics."""
     results = []
-    for name in datasets:
-        for family in families:
-            runs = [r for r in done if r["dataset"] == name and r["family"] == family]
-            first = next(r for r in runs if r["seed"] == 0)
-            row = {
-                "dataset": name,
-                "family": family,
-                "seeds": len(runs),
-                "diverged_seeds": sum(r["diverged"] for r in runs),
-            }
-            if not first["diverged"]:
-                keys = ("train_seconds", "epochs", "settings", "metrics")
-                row.update({key: first[key] for key in keys})
-            results.append(row)
+    for name, family, K in sorted({(r["dataset"], r["family"], r["K"]) for r in done}):
+        runs = [r for r in done if r["dataset"] == name and r["family"] == family]
+        overrides, hyperparameters = SETTINGS[(family, K)]
+        row = {
+            "dataset": name,
+            "family": family,
+            "settings": {"training": overrides, "hyperparameters": hyperparameters},
+            "seeds": sorted(r["seed"] for r in runs),
+            "diverged_seeds": sorted(r["seed"] for r in runs if r["diverged"]),
+            "machine": machine,
+        }
+        first = next((r for r in runs if r["seed"] == 0 and not r["diverged"]), None)
+        if first is not None:
+            row.update({key: first[key] for key in ("train_seconds", "epochs", "metrics")})
+        results.append(row)
     return results
 
 
-def machine(jobs: int) -> dict:
+def merge(earlier: list[dict], new: list[dict]) -> list[dict]:
+    r"""The earlier rows with the new ones in place of those of the same dataset and family; a
+    row with the same settings keeps its earlier seeds, and its metrics where seed 0 is not
+    among the new seeds."""
+    rows = {(row["dataset"], row["family"]): row for row in earlier}
+    for row in new:
+        old = rows.get((row["dataset"], row["family"]))
+        if old is not None and old["settings"] == row["settings"]:
+            scored = row if 0 in row["seeds"] else old
+            row = {
+                **scored,
+                "seeds": sorted(set(old["seeds"]) | set(row["seeds"])),
+                "diverged_seeds": sorted(set(old["diverged_seeds"]) | set(row["diverged_seeds"])),
+            }
+        rows[(row["dataset"], row["family"])] = row
+    order = list(FAMILIES)
+    return sorted(rows.values(), key=lambda row: (row["dataset"], order.index(row["family"])))
+
+
+def machine(jobs: int, threads: int = 1) -> dict:
     return {
         **describe_machine(),
         "torch": torch.__version__,
-        "threads_per_training": 1,
+        "threads_per_training": threads,
         "trainings_at_once": jobs,
     }
 
@@ -163,7 +189,8 @@ def print_table(results: list[dict]) -> None:
     for row in results:
         metrics = row.get("metrics")
         if metrics is None:
-            table.add_row(row["dataset"], row["family"], "diverged", "", "", "", "")
+            why = "diverged" if 0 in row["diverged_seeds"] else "seed 0 not trained"
+            table.add_row(row["dataset"], row["family"], why, "", "", "", "")
             continue
         nll, hellinger = metrics["nll"], metrics.get("hellinger")
         # A bounded family's NLL is over its in-bounds rows (the others have no -inf rows).
@@ -175,7 +202,7 @@ def print_table(results: list[dict]) -> None:
             f"{nll['gap']:.4f} ± {nll['gap_se']:.4f}" if nll.get("gap") is not None else "n/a",
             f"{hellinger['mean']:.4f}" if hellinger else "n/a",
             f"{row['train_seconds'] / 60:.1f} min ({row['epochs']} ep)",
-            f"{row['diverged_seeds']} / {row['seeds']}",
+            f"{len(row['diverged_seeds'])} / {len(row['seeds'])}",
         )
     Console().print(table)
 

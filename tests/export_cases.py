@@ -45,6 +45,7 @@ CASES = {
     "gmm": ("k2", "gmm", {**SMALL, "components": 3, "background": True}),
     "discretized": ("k2", "discretized", {**SMALL, "bins": 16}),
     "flow": ("k2", "flow", {**SMALL, "transforms": 2, "hidden": 16}),
+    "flow-spline": ("k2", "flow", {**SMALL, "transforms": 2, "hidden": 16, "coupling": "spline"}),
     "flow-k1": ("k1", "flow", {**SMALL, "transforms": 2, "bins": 8}),
     "gmm-image": ("image", "gmm", {**SMALL, "components": 2}),
 }

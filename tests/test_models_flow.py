@@ -8,7 +8,7 @@ import torch
 from scipy import integrate, stats
 
 from zoo.models.base import DataSpec
-from zoo.models.flow import Flow, coupling_mask
+from zoo.models.flow import COUPLINGS, Flow, coupling_mask
 from zoo.models.spline import spline_forward, spline_inverse
 
 MEAN, STD = np.array([0.7, -1.2, 0.3, 2.0, -0.5, 1.0]), np.array([2.5, 0.6, 1.3, 0.8, 3.0, 1.1])
@@ -60,10 +60,17 @@ def tan_grid(K, points, c=3.0):
     return torch.as_tensor(grid), weight
 
 
-@pytest.mark.parametrize("K", [1, 2])
-def test_density_integrates_to_one(K):
-    f = model(K).double()
-    points, weight = tan_grid(K, 20_000 if K == 1 else 250)
+# Every K with each coupling that applies to it.
+FLOWS = [(1, "affine"), (2, "affine"), (2, "spline")]
+# Composed random splines make sharp densities that a grid resolves only finely; fewer and
+# smoother ones stay far from the normal and are integrated to 1e-5 on 600 points an axis.
+SMOOTH = {"affine": {}, "spline": {"scale": 0.2, "transforms": 3}}
+
+
+@pytest.mark.parametrize("K, coupling", FLOWS)
+def test_density_integrates_to_one(K, coupling):
+    f = model(K, coupling=coupling, **SMOOTH[coupling]).double()
+    points, weight = tan_grid(K, 20_000 if K == 1 else {"affine": 250, "spline": 600}[coupling])
     with torch.no_grad():
         for x in conditions(2).double():
             density = f.log_prob(x.expand(len(points), -1), points).exp().numpy()
@@ -92,8 +99,9 @@ def test_samples_agree_with_log_prob_1d():
     assert stats.kstest(np.interp(samples, axis, cdf / cdf[-1]), "uniform").pvalue > 1e-3
 
 
-def test_samples_agree_with_log_prob_2d():
-    f = model(2).double()
+@pytest.mark.parametrize("coupling", COUPLINGS)
+def test_samples_agree_with_log_prob_2d(coupling):
+    f = model(2, coupling=coupling, **SMOOTH[coupling]).double()
     x = conditions(1).double()
     cells, fine = 8, 16
     points, axes = box(2, 3, cells * fine + 1)
@@ -117,9 +125,9 @@ def test_samples_agree_with_log_prob_2d():
     assert stats.chisquare(observed, expected * observed.sum() / expected.sum()).pvalue > 1e-3
 
 
-@pytest.mark.parametrize("K", [1, 2, 3, 6])
-def test_latent_inverts_sampling(K):
-    f = model(K).double()
+@pytest.mark.parametrize("K, coupling", [*FLOWS, (3, "affine"), (3, "spline"), (6, "spline")])
+def test_latent_inverts_sampling(K, coupling):
+    f = model(K, coupling=coupling).double()
     x = conditions(4).double()
     z = 2.5 * torch.randn(4, 50, K, dtype=torch.float64)  # some beyond the spline interval
     with torch.no_grad():
@@ -128,9 +136,9 @@ def test_latent_inverts_sampling(K):
     torch.testing.assert_close(back.reshape(4, 50, K), z, rtol=0, atol=1e-6)
 
 
-@pytest.mark.parametrize("K", [1, 2, 3])
-def test_log_det_is_the_jacobian(K):
-    f = model(K).double()
+@pytest.mark.parametrize("K, coupling", [*FLOWS, (3, "affine"), (3, "spline")])
+def test_log_det_is_the_jacobian(K, coupling):
+    f = model(K, coupling=coupling).double()
     x = conditions(5).double()
     eps = torch.as_tensor(MEAN[:K] + 3 * STD[:K] * np.random.default_rng(K).normal(size=(5, K)))
     _, log_det = f.latent(x, eps)
@@ -228,9 +236,12 @@ def test_one_dimensional_flow_beats_a_gaussian_on_bimodal_data(one_thread):
     assert nll < gaussian - 0.5  # the mixture's entropy is 0.72 nats below the Gaussian's
 
 
-@pytest.mark.parametrize("K, condition_shape", [(1, (2,)), (2, (2,)), (3, (8, 8))])
-def test_gradients_reach_every_parameter(K, condition_shape):
-    f = model(K, condition_shape)
+@pytest.mark.parametrize(
+    "K, condition_shape, coupling",
+    [(1, (2,), "affine"), (2, (2,), "affine"), (3, (8, 8), "affine"), (2, (2,), "spline")],
+)
+def test_gradients_reach_every_parameter(K, condition_shape, coupling):
+    f = model(K, condition_shape, coupling=coupling)
     x = conditions(16, condition_shape)
     eps = torch.as_tensor(MEAN[:K] + STD[:K] * np.random.default_rng(0).normal(size=(16, K)))
     f.log_prob(x, eps.float()).mean().backward()
@@ -255,13 +266,25 @@ def test_shapes_and_determinism(K, condition_shape):
 
 
 def test_default_hyperparameters():
-    defaults = {"width": 128, "depth": 3, "transforms": 6, "hidden": 128, "bins": 16}
+    defaults = {
+        "width": 128,
+        "depth": 3,
+        "transforms": 6,
+        "hidden": 128,
+        "bins": 16,
+        "coupling": "affine",
+    }
     assert Flow(spec(1)).hyperparameters() == defaults
 
 
-@pytest.mark.parametrize("K", [1, 2])
-def test_hyperparameters_rebuild_the_model(K):
-    f = model(K, transforms=3, bins=7)
+def test_unknown_coupling_is_refused():
+    with pytest.raises(ValueError, match="coupling must be one of affine, spline"):
+        Flow(spec(2), coupling="additive")
+
+
+@pytest.mark.parametrize("K, coupling", FLOWS)
+def test_hyperparameters_rebuild_the_model(K, coupling):
+    f = model(K, transforms=3, bins=7, coupling=coupling)
     copy = Flow(spec(K), **f.hyperparameters())
     copy.load_state_dict(f.state_dict())
     x, eps = conditions(4), torch.randn(4, K)

@@ -124,6 +124,9 @@ def train_command(
         int | None, typer.Option(help="discretized, flow: bins per dimension.")
     ] = None,
     transforms: Annotated[int | None, typer.Option(help="flow: coupling transforms.")] = None,
+    coupling: Annotated[
+        str | None, typer.Option(help="flow, K ≥ 2: affine (RealNVP) or spline couplings.")
+    ] = None,
     root: RootOption = Path("datasets"),
 ) -> None:
     r"""Train a model family on a built dataset (torchrun-ready)."""
@@ -136,6 +139,7 @@ def train_command(
         "background": background,
         "bins": bins,
         "transforms": transforms,
+        "coupling": coupling,
     }
     result = train(
         dataset,

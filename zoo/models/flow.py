@@ -1,9 +1,11 @@
 r"""Generative family: a conditional normalising flow from a standard normal to the residuals."""
 
 __all__ = [
+    "COUPLINGS",
     "AffineCoupling",
     "ConditionalAffine",
     "Flow",
+    "SplineCoupling",
     "coupling_mask",
 ]
 
@@ -13,7 +15,7 @@ import torch
 from torch import Tensor, nn
 
 from zoo.models.base import LOG_TWO_PI, DataSpec, DensityModel
-from zoo.models.spline import ConditionalSpline
+from zoo.models.spline import ConditionalSpline, spline_forward, spline_inverse
 
 # Log-scale bounds: one coupling rescales by at most e^3 (several compose); the location-scale
 # layer by at most e^5 around the dataset's standard deviation, ample for heteroscedasticity.
@@ -121,14 +123,71 @@ class AffineCoupling(nn.Module):
         return (y - shift) * torch.exp(-log_scale), -log_scale.sum(dim=-1)
 
 
+class SplineCoupling(nn.Module):
+    r"""A conditional rational-quadratic coupling: the dimensions where the mask is one pass
+    unchanged, the others go through monotone rational-quadratic splines on :math:`[-5, 5]`
+    with identity tails, whose knots are an MLP of the kept dimensions and the encoded
+    condition.
+
+    A spline can put a sharp edge or a flat top in one step, which stacked affine couplings
+    approximate only slowly, so it suits box-shaped (high-kurtosis) and multimodal residuals.
+    The MLP is :class:`AffineCoupling`'s; its last layer starts at zero, which is the identity.
+
+    Arguments:
+        mask: The mask, with shape :math:`(K,)`; see :func:`coupling_mask`.
+        features: The width of the encoded condition.
+        hidden: The width of the MLP's two hidden layers.
+        bins: The number of bins of each spline.
+
+    References:
+        | Neural Spline Flows (Durkan et al., 2019)
+        | https://arxiv.org/abs/1906.04032
+    """
+
+    def __init__(self, mask: Tensor, features: int, hidden: int, bins: int) -> None:
+        super().__init__()
+        K = mask.numel()
+        self.bins = bins
+        self.register_buffer("mask", mask, persistent=False)
+        self.value = nn.Linear(K, hidden)
+        self.condition = nn.Linear(features, hidden, bias=False)
+        self.hyper = nn.Sequential(
+            nn.SiLU(), nn.Linear(hidden, hidden), nn.SiLU(), nn.Linear(hidden, K * (3 * bins - 1))
+        )
+        nn.init.zeros_(self.hyper[-1].weight)
+        nn.init.zeros_(self.hyper[-1].bias)
+
+    def _knots(self, y: Tensor, h: Tensor) -> list[Tensor]:
+        raw = self.hyper(self.value(self.mask * y) + self.condition(h))
+        raw = raw.unflatten(-1, (self.mask.numel(), 3 * self.bins - 1))
+        return list(raw.split([self.bins, self.bins, self.bins - 1], dim=-1))
+
+    def forward(self, z: Tensor, h: Tensor) -> Tensor:
+        r"""Maps :math:`z` :math:`(*, K)` towards the data given features ``h``
+        (broadcastable)."""
+        y = spline_forward(z, *self._knots(z, h), SPLINE_BOUND)[0]
+        return self.mask * z + (1 - self.mask) * y
+
+    def inverse(self, y: Tensor, h: Tensor) -> tuple[Tensor, Tensor]:
+        r"""Maps :math:`y` towards the latent; returns it and :math:`\log |\det dz / dy|`."""
+        z, log_slope = spline_inverse(y, *self._knots(y, h), SPLINE_BOUND)
+        free = 1 - self.mask
+        return self.mask * y + free * z, (free * log_slope).sum(dim=-1)
+
+
+COUPLINGS = ("affine", "spline")
+r"""The coupling layers of a flow on :math:`K \geq 2`: RealNVP's affine, or rational-quadratic."""
+
+
 class Flow(DensityModel):
     r"""A conditional normalising flow on standardised residuals with a standard normal base.
 
     Sampling maps :math:`z \sim \mathcal{N}(0, I)` through ``transforms`` layers and then a
     :class:`ConditionalAffine`, all conditioned on the encoded condition :math:`h`:
 
-    * :math:`K \geq 2`: :class:`AffineCoupling` layers with the masks of
-      :func:`coupling_mask` (conditional RealNVP);
+    * :math:`K \geq 2`: coupling layers with the masks of :func:`coupling_mask`,
+      :class:`AffineCoupling` (conditional RealNVP, the paper's flow) or
+      :class:`SplineCoupling` (a neural spline flow);
     * :math:`K = 1`: a coupling has nothing to split, and stacked affine layers collapse to a
       conditional Gaussian, so the layers are element-wise :class:`ConditionalSpline` on
       :math:`[-5, 5]` with identity tails.
@@ -143,7 +202,12 @@ class Flow(DensityModel):
         depth: Depth of the condition encoder.
         transforms: The number of couplings (:math:`K \geq 2`) or splines (:math:`K = 1`).
         hidden: The hidden width of each coupling's MLP (:math:`K \geq 2`).
-        bins: The number of bins of each spline (:math:`K = 1`).
+        bins: The number of bins of each spline.
+        coupling: ``"affine"`` or ``"spline"`` couplings (:math:`K \geq 2`); see
+            :data:`COUPLINGS`.
+
+    Raises:
+        ValueError: An unknown coupling.
 
     References:
         | Deep Modeling of Non-Gaussian Aleatoric Uncertainty (Acharya et al., 2025)
@@ -166,13 +230,22 @@ class Flow(DensityModel):
         transforms: int = 6,
         hidden: int = 128,
         bins: int = 16,
+        coupling: str = "affine",
     ) -> None:
+        if coupling not in COUPLINGS:
+            raise ValueError(f"coupling must be one of {', '.join(COUPLINGS)}, got {coupling!r}")
         super().__init__(spec, width, depth)
         self.transforms, self.hidden, self.bins = transforms, hidden, bins
+        self.coupling = coupling
         layers: list[nn.Module]
         if self.K == 1:
             layers = [
                 ConditionalSpline(self.features, 1, bins, SPLINE_BOUND) for _ in range(transforms)
+            ]
+        elif coupling == "spline":
+            layers = [
+                SplineCoupling(coupling_mask(self.K, index), self.features, hidden, bins)
+                for index in range(transforms)
             ]
         else:
             layers = [
@@ -187,6 +260,7 @@ class Flow(DensityModel):
             "transforms": self.transforms,
             "hidden": self.hidden,
             "bins": self.bins,
+            "coupling": self.coupling,
         }
 
     def latent(self, x: Tensor, eps: Tensor) -> tuple[Tensor, Tensor]:
