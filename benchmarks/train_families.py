@@ -16,6 +16,8 @@ to a row's earlier ones where the settings are the same, so the NaN count can gr
 import argparse
 import json
 import multiprocessing
+import shutil
+import statistics
 import time
 from pathlib import Path
 from typing import Any
@@ -34,19 +36,25 @@ from zoo.train import TrainConfig, TrainingDiverged, train
 RECIPES = Path(__file__).parent.parent / "datasets"
 
 # (family, K) -> (optimisation settings, family hyper-parameters). The epochs are what fits the
-# 15-minute budget on one core (the discretized decoder at K = 2 costs about 30 s an epoch); the
-# gmm runs its whole cosine schedule, which gave it a lower gap than stopping early.
+# 15-minute budget on one core (the discretized decoder at K = 2 costs about 60 s an epoch); the
+# gmm runs its whole cosine schedule, which gave it a lower gap than stopping early. Chosen on
+# the validation NLL: at K = 1 the gmm is limited by variance, and a 64-wide encoder beat 32 and
+# 128; at K = 2 the gmm and the flow are limited by optimisation, and a peak rate of 3e-3 beat
+# 1e-3, as spline couplings beat affine ones.
 SETTINGS: dict[tuple[str, int], tuple[dict[str, Any], dict[str, Any]]] = {
     ("fixed-gaussian", 1): ({}, {}),
     ("fixed-gaussian", 2): ({}, {}),
     ("gaussian", 1): ({"max_epochs": 200}, {}),
     ("gaussian", 2): ({"max_epochs": 200}, {}),
-    ("gmm", 1): ({"max_epochs": 300, "patience": 300}, {"components": 16}),
-    ("gmm", 2): ({"max_epochs": 300, "patience": 300}, {"components": 16}),
+    ("gmm", 1): ({"max_epochs": 300, "patience": 300}, {"components": 16, "width": 64}),
+    ("gmm", 2): (
+        {"max_epochs": 300, "patience": 300, "learning_rate": 3e-3},
+        {"components": 16},
+    ),
     ("discretized", 1): ({"max_epochs": 100}, {}),
     ("discretized", 2): ({"max_epochs": 25, "patience": 5}, {}),
     ("flow", 1): ({"max_epochs": 150}, {}),
-    ("flow", 2): ({"max_epochs": 100}, {}),
+    ("flow", 2): ({"max_epochs": 100, "learning_rate": 3e-3}, {"coupling": "spline"}),
 }
 
 
@@ -56,32 +64,30 @@ def dataset_folder(name: str, root: Path) -> Path:
 
 
 def run_one(task: dict[str, Any]) -> dict[str, Any]:
-    r"""Trains (and for seed 0 evaluates) one family in a worker process on one thread."""
+    r"""Trains (unless ``score_only``) and evaluates one family in a worker on one thread."""
     torch.set_num_threads(1)
-    overrides, hyperparameters = SETTINGS[(task["family"], task["K"])]
-    config = TrainConfig(**{**overrides, "seed": task["seed"]})
     run = Path(task["runs"]) / f"{task['family']}.{task['dataset']}.seed{task['seed']}"
-    start = time.perf_counter()
-    try:
-        result = train(
-            task["folder"],
-            task["family"],
-            out=run,
-            config=config,
-            hyperparameters=hyperparameters,
-            progress=False,
-        )
-    except TrainingDiverged:
-        return {**task, "diverged": True}
-    seconds = time.perf_counter() - start
-    metrics = evaluate_run(run, plots=True) if task["seed"] == 0 else None
-    return {
-        **task,
-        "diverged": False,
-        "train_seconds": seconds,
-        "epochs": result.epochs,
-        "metrics": metrics,
-    }
+    trained = {}
+    if not task["score_only"]:
+        overrides, hyperparameters = SETTINGS[(task["family"], task["K"])]
+        config = TrainConfig(**{**overrides, "seed": task["seed"]})
+        # The benchmark's own folder from an earlier run of it, which this row replaces.
+        shutil.rmtree(run, ignore_errors=True)
+        start = time.perf_counter()
+        try:
+            result = train(
+                task["folder"],
+                task["family"],
+                out=run,
+                config=config,
+                hyperparameters=hyperparameters,
+                progress=False,
+            )
+        except TrainingDiverged:
+            return {**task, "diverged": True}
+        trained = {"train_seconds": time.perf_counter() - start, "epochs": result.epochs}
+    metrics = evaluate_run(run, plots=task["seed"] == 0)
+    return {**task, **trained, "diverged": False, "metrics": metrics}
 
 
 def main() -> None:
@@ -92,6 +98,9 @@ def main() -> None:
         "--seeds", type=int, nargs="+", default=[0], help="seeds for the NaN count; 0 is scored"
     )
     parser.add_argument("--jobs", type=int, default=2, help="trainings at once, one core each")
+    parser.add_argument(
+        "--score-only", action="store_true", help="score the run folders an earlier run left"
+    )
     parser.add_argument("--root", type=Path, default=Path("datasets"))
     parser.add_argument("--runs", type=Path, default=Path("benchmarks/runs"))
     parser.add_argument(
@@ -113,6 +122,7 @@ def main() -> None:
                         "seed": seed,
                         "folder": str(folder),
                         "runs": str(args.runs),
+                        "score_only": args.score_only,
                     }
                 )
     # The longest trainings first, so that the two cores finish together.
@@ -132,8 +142,8 @@ def main() -> None:
 
 
 def summarise(done: list[dict], machine: dict) -> list[dict]:
-    r"""One row per dataset and family trained: the seeds, those that diverged and, where seed
-    0 was trained and did not diverge, its time, epochs and metrics."""
+    r"""One row per dataset and family: the seeds trained, those that diverged, every scored
+    seed's gap and, from seed 0, the metrics and (where it was trained) the time and epochs."""
     results = []
     for name, family, K in sorted({(r["dataset"], r["family"], r["K"]) for r in done}):
         runs = [r for r in done if r["dataset"] == name and r["family"] == family]
@@ -142,30 +152,37 @@ def summarise(done: list[dict], machine: dict) -> list[dict]:
             "dataset": name,
             "family": family,
             "settings": {"training": overrides, "hyperparameters": hyperparameters},
-            "seeds": sorted(r["seed"] for r in runs),
+            "seeds": sorted(r["seed"] for r in runs if not r["score_only"]),
             "diverged_seeds": sorted(r["seed"] for r in runs if r["diverged"]),
-            "machine": machine,
+            "gaps": {
+                str(r["seed"]): r["metrics"]["nll"]["gap"]
+                for r in runs
+                if not r["diverged"] and r["metrics"]["nll"].get("gap") is not None
+            },
         }
         first = next((r for r in runs if r["seed"] == 0 and not r["diverged"]), None)
         if first is not None:
-            row.update({key: first[key] for key in ("train_seconds", "epochs", "metrics")})
+            row["metrics"] = first["metrics"]
+            if not first["score_only"]:
+                row.update(train_seconds=first["train_seconds"], epochs=first["epochs"])
+                row["machine"] = machine
         results.append(row)
     return results
 
 
 def merge(earlier: list[dict], new: list[dict]) -> list[dict]:
     r"""The earlier rows with the new ones in place of those of the same dataset and family; a
-    row with the same settings keeps its earlier seeds, and its metrics where seed 0 is not
-    among the new seeds."""
+    row with the same settings keeps what the new one lacks and the union of both's seeds."""
     rows = {(row["dataset"], row["family"]): row for row in earlier}
     for row in new:
         old = rows.get((row["dataset"], row["family"]))
         if old is not None and old["settings"] == row["settings"]:
-            scored = row if 0 in row["seeds"] else old
             row = {
-                **scored,
+                **old,
+                **row,
                 "seeds": sorted(set(old["seeds"]) | set(row["seeds"])),
                 "diverged_seeds": sorted(set(old["diverged_seeds"]) | set(row["diverged_seeds"])),
+                "gaps": {**old.get("gaps", {}), **row["gaps"]},
             }
         rows[(row["dataset"], row["family"])] = row
     order = list(FAMILIES)
@@ -181,16 +198,33 @@ def machine(jobs: int, threads: int = 1) -> dict:
     }
 
 
+def seed_spread(gaps: dict[str, float]) -> str:
+    r"""Mean ± standard deviation of the seeds' gaps, and how many."""
+    if len(gaps) < 2:
+        return ""
+    values = list(gaps.values())
+    return f"{statistics.mean(values):.4f} ± {statistics.stdev(values):.4f} ({len(values)})"
+
+
 def print_table(results: list[dict]) -> None:
     table = Table(title="families on Table I datasets (test split)")
-    columns = ("dataset", "family", "NLL ± SE", "gap ± SE", "Hellinger", "train", "NaN seeds")
+    columns = (
+        "dataset",
+        "family",
+        "NLL ± SE",
+        "gap ± SE",
+        "gap over seeds",
+        "Hellinger",
+        "train",
+        "NaN seeds",
+    )
     for column in columns:
         table.add_column(column, justify="left" if column in ("dataset", "family") else "right")
     for row in results:
         metrics = row.get("metrics")
         if metrics is None:
             why = "diverged" if 0 in row["diverged_seeds"] else "seed 0 not trained"
-            table.add_row(row["dataset"], row["family"], why, "", "", "", "")
+            table.add_row(row["dataset"], row["family"], why, "", "", "", "", "")
             continue
         nll, hellinger = metrics["nll"], metrics.get("hellinger")
         # A bounded family's NLL is over its in-bounds rows (the others have no -inf rows).
@@ -200,6 +234,7 @@ def print_table(results: list[dict]) -> None:
             row["family"],
             f"{mean:.4f} ± {error:.4f}",
             f"{nll['gap']:.4f} ± {nll['gap_se']:.4f}" if nll.get("gap") is not None else "n/a",
+            seed_spread(row.get("gaps", {})),
             f"{hellinger['mean']:.4f}" if hellinger else "n/a",
             f"{row['train_seconds'] / 60:.1f} min ({row['epochs']} ep)",
             f"{len(row['diverged_seeds'])} / {len(row['seeds'])}",
