@@ -75,7 +75,36 @@ class ConditionalAffine(nn.Module):
         return (y - shift) * torch.exp(-log_scale), -log_scale.sum(dim=-1)
 
 
-class AffineCoupling(nn.Module):
+class _Coupling(nn.Module):
+    r"""The part every coupling shares: its float mask and the MLP of the kept dimensions and
+    the encoded condition that gives the transform's parameters, whose last layer starts at
+    zero.
+
+    Arguments:
+        mask: The mask, with shape :math:`(K,)`; see :func:`coupling_mask`.
+        features: The width of the encoded condition.
+        hidden: The width of the MLP's two hidden layers.
+        outputs: The number of parameters the MLP gives.
+    """
+
+    def __init__(self, mask: Tensor, features: int, hidden: int, outputs: int) -> None:
+        super().__init__()
+        self.register_buffer("mask", mask, persistent=False)
+        # The MLP's first layer on [mask * y, h], split so that h broadcasts over samples.
+        self.value = nn.Linear(mask.numel(), hidden)
+        self.condition = nn.Linear(features, hidden, bias=False)
+        self.hyper = nn.Sequential(
+            nn.SiLU(), nn.Linear(hidden, hidden), nn.SiLU(), nn.Linear(hidden, outputs)
+        )
+        nn.init.zeros_(self.hyper[-1].weight)
+        nn.init.zeros_(self.hyper[-1].bias)
+
+    def conditioner(self, y: Tensor, h: Tensor) -> Tensor:
+        r"""The transform's parameters from the kept dimensions of ``y`` and features ``h``."""
+        return self.hyper(self.value(self.mask * y) + self.condition(h))
+
+
+class AffineCoupling(_Coupling):
     r"""A conditional affine coupling: the dimensions where the mask is one pass unchanged,
     the others are scaled by :math:`\exp(s)`, :math:`|s| < 3`, and shifted, where :math:`s`
     and the shift are an MLP of the kept dimensions and the encoded condition.
@@ -94,20 +123,10 @@ class AffineCoupling(nn.Module):
     """
 
     def __init__(self, mask: Tensor, features: int, hidden: int) -> None:
-        super().__init__()
-        K = mask.numel()
-        self.register_buffer("mask", mask, persistent=False)
-        # The MLP's first layer on [mask * y, h], split so that h broadcasts over samples.
-        self.value = nn.Linear(K, hidden)
-        self.condition = nn.Linear(features, hidden, bias=False)
-        self.hyper = nn.Sequential(
-            nn.SiLU(), nn.Linear(hidden, hidden), nn.SiLU(), nn.Linear(hidden, 2 * K)
-        )
-        nn.init.zeros_(self.hyper[-1].weight)
-        nn.init.zeros_(self.hyper[-1].bias)
+        super().__init__(mask, features, hidden, 2 * mask.numel())
 
     def _shift_log_scale(self, y: Tensor, h: Tensor) -> tuple[Tensor, Tensor]:
-        shift, raw = self.hyper(self.value(self.mask * y) + self.condition(h)).chunk(2, dim=-1)
+        shift, raw = self.conditioner(y, h).chunk(2, dim=-1)
         free = 1 - self.mask
         return free * shift, free * _soft_clamp(raw, COUPLING_BOUND)
 
@@ -123,7 +142,7 @@ class AffineCoupling(nn.Module):
         return (y - shift) * torch.exp(-log_scale), -log_scale.sum(dim=-1)
 
 
-class SplineCoupling(nn.Module):
+class SplineCoupling(_Coupling):
     r"""A conditional rational-quadratic coupling: the dimensions where the mask is one pass
     unchanged, the others go through monotone rational-quadratic splines on :math:`[-5, 5]`
     with identity tails, whose knots are an MLP of the kept dimensions and the encoded
@@ -131,7 +150,7 @@ class SplineCoupling(nn.Module):
 
     A spline can put a sharp edge or a flat top in one step, which stacked affine couplings
     approximate only slowly, so it suits box-shaped (high-kurtosis) and multimodal residuals.
-    The MLP is :class:`AffineCoupling`'s; its last layer starts at zero, which is the identity.
+    Its MLP is :class:`AffineCoupling`'s; its last layer starts at zero: the identity.
 
     Arguments:
         mask: The mask, with shape :math:`(K,)`; see :func:`coupling_mask`.
@@ -145,21 +164,11 @@ class SplineCoupling(nn.Module):
     """
 
     def __init__(self, mask: Tensor, features: int, hidden: int, bins: int) -> None:
-        super().__init__()
-        K = mask.numel()
+        super().__init__(mask, features, hidden, mask.numel() * (3 * bins - 1))
         self.bins = bins
-        self.register_buffer("mask", mask, persistent=False)
-        self.value = nn.Linear(K, hidden)
-        self.condition = nn.Linear(features, hidden, bias=False)
-        self.hyper = nn.Sequential(
-            nn.SiLU(), nn.Linear(hidden, hidden), nn.SiLU(), nn.Linear(hidden, K * (3 * bins - 1))
-        )
-        nn.init.zeros_(self.hyper[-1].weight)
-        nn.init.zeros_(self.hyper[-1].bias)
 
     def _knots(self, y: Tensor, h: Tensor) -> list[Tensor]:
-        raw = self.hyper(self.value(self.mask * y) + self.condition(h))
-        raw = raw.unflatten(-1, (self.mask.numel(), 3 * self.bins - 1))
+        raw = self.conditioner(y, h).unflatten(-1, (self.mask.numel(), 3 * self.bins - 1))
         return list(raw.split([self.bins, self.bins, self.bins - 1], dim=-1))
 
     def forward(self, z: Tensor, h: Tensor) -> Tensor:
