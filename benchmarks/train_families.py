@@ -5,9 +5,11 @@ Builds each dataset from its committed recipe if it is not built yet, trains eve
 on the test split, prints a table and writes benchmarks/results/train_families.json. Each
 training runs in its own process on one thread; `--jobs 2` runs two at once, one per core, so a
 reported time is what one core takes. `--seeds` lists the seeds to train, with the same
-settings, to count runs whose loss became non-finite; seed 0 is the one evaluated. A run merges
-into the JSON: it replaces the rows of the datasets and families it trains, and adds its seeds
-to a row's earlier ones where the settings are the same, so the NaN count can grow in parts.
+settings, to count runs whose loss became non-finite; every seed is scored, the table shows seed
+0's metrics and the gap's spread over seeds, and `--score-only` scores run folders an earlier
+run left. A run merges into the JSON: it replaces the rows of the datasets and families it
+trains, and adds its seeds to a row's earlier ones where the settings are the same, so the NaN
+count can grow in parts.
 
     python benchmarks/train_families.py [--datasets scalar-k1 scalar-k2] [--families gmm flow]
     python benchmarks/train_families.py --families gmm --seeds 1 2 3 4
@@ -31,7 +33,7 @@ from zoo.data import build_dataset, load_recipe
 from zoo.evaluate import evaluate_run
 from zoo.machine import describe_machine
 from zoo.models import FAMILIES
-from zoo.train import TrainConfig, TrainingDiverged, train
+from zoo.train import LOG, TrainConfig, TrainingDiverged, train
 
 RECIPES = Path(__file__).parent.parent / "datasets"
 
@@ -67,8 +69,11 @@ def run_one(task: dict[str, Any]) -> dict[str, Any]:
     r"""Trains (unless ``score_only``) and evaluates one family in a worker on one thread."""
     torch.set_num_threads(1)
     run = Path(task["runs"]) / f"{task['family']}.{task['dataset']}.seed{task['seed']}"
-    trained = {}
-    if not task["score_only"]:
+    if task["score_only"]:
+        # The time and epochs the run's own log recorded.
+        log = (run / LOG).read_text().splitlines()
+        trained = {"train_seconds": json.loads(log[-1])["seconds"], "epochs": len(log)}
+    else:
         overrides, hyperparameters = SETTINGS[(task["family"], task["K"])]
         config = TrainConfig(**{**overrides, "seed": task["seed"]})
         # The benchmark's own folder from an earlier run of it, which this row replaces.
@@ -95,11 +100,13 @@ def main() -> None:
     parser.add_argument("--datasets", nargs="+", default=["scalar-k1", "scalar-k2"])
     parser.add_argument("--families", nargs="+", default=list(FAMILIES))
     parser.add_argument(
-        "--seeds", type=int, nargs="+", default=[0], help="seeds for the NaN count; 0 is scored"
+        "--seeds", type=int, nargs="+", default=[0], help="seeds to train and score"
     )
     parser.add_argument("--jobs", type=int, default=2, help="trainings at once, one core each")
     parser.add_argument(
-        "--score-only", action="store_true", help="score the run folders an earlier run left"
+        "--score-only",
+        action="store_true",
+        help="score the run folders an earlier run left; time and epochs from their logs",
     )
     parser.add_argument("--root", type=Path, default=Path("datasets"))
     parser.add_argument("--runs", type=Path, default=Path("benchmarks/runs"))
@@ -143,7 +150,7 @@ def main() -> None:
 
 def summarise(done: list[dict], machine: dict) -> list[dict]:
     r"""One row per dataset and family: the seeds trained, those that diverged, every scored
-    seed's gap and, from seed 0, the metrics and (where it was trained) the time and epochs."""
+    seed's gap and, from seed 0, the metrics, time and epochs."""
     results = []
     for name, family, K in sorted({(r["dataset"], r["family"], r["K"]) for r in done}):
         runs = [r for r in done if r["dataset"] == name and r["family"] == family]
@@ -163,9 +170,8 @@ def summarise(done: list[dict], machine: dict) -> list[dict]:
         first = next((r for r in runs if r["seed"] == 0 and not r["diverged"]), None)
         if first is not None:
             row["metrics"] = first["metrics"]
-            if not first["score_only"]:
-                row.update(train_seconds=first["train_seconds"], epochs=first["epochs"])
-                row["machine"] = machine
+            row.update(train_seconds=first["train_seconds"], epochs=first["epochs"])
+            row["machine"] = machine
         results.append(row)
     return results
 
