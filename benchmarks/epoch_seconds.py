@@ -22,7 +22,7 @@ from train_families import RECIPES, SETTINGS, dataset_folder, machine
 
 from zoo.data import load_recipe
 from zoo.models import FAMILIES
-from zoo.train import TrainConfig, train
+from zoo.train import LOG, TrainConfig, train
 
 
 def main() -> None:
@@ -48,9 +48,7 @@ def main() -> None:
                 run = Path(scratch) / "run"
                 config = TrainConfig(max_epochs=args.epochs)
                 train(folder, family, out=run, config=config, hyperparameters=hyperparameters)
-                log = [
-                    json.loads(line) for line in (run / "train_log.jsonl").read_text().splitlines()
-                ]
+                log = [json.loads(line) for line in (run / LOG).read_text().splitlines()]
             elapsed = [entry["seconds"] for entry in log]
             per_epoch = statistics.median(
                 b - a for a, b in zip(elapsed, elapsed[1:], strict=False)

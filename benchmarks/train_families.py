@@ -40,9 +40,9 @@ RECIPES = Path(__file__).parent.parent / "datasets"
 # (family, K) -> (optimisation settings, family hyper-parameters). The epochs are what fits the
 # 15-minute budget on one core (the discretized decoder at K = 2 costs about 60 s an epoch); the
 # gmm runs its whole cosine schedule, which gave it a lower gap than stopping early. Chosen on
-# the validation NLL: at K = 1 the gmm is limited by variance, and a 64-wide encoder beat 32 and
-# 128; at K = 2 the gmm and the flow are limited by optimisation, and a peak rate of 3e-3 beat
-# 1e-3, as spline couplings beat affine ones.
+# seed 0's validation NLL: at K = 1 a 64-wide gmm encoder beat 32 and 128 (by less than the
+# spread over seeds); at K = 2 the gmm and the flow are limited by optimisation, and a peak
+# rate of 3e-3 beat 1e-3, as spline couplings beat affine ones.
 SETTINGS: dict[tuple[str, int], tuple[dict[str, Any], dict[str, Any]]] = {
     ("fixed-gaussian", 1): ({}, {}),
     ("fixed-gaussian", 2): ({}, {}),
@@ -171,7 +171,10 @@ def summarise(done: list[dict], machine: dict) -> list[dict]:
         if first is not None:
             row["metrics"] = first["metrics"]
             row.update(train_seconds=first["train_seconds"], epochs=first["epochs"])
-            row["machine"] = machine
+            # A rescored run's log gives its time, not how many trainings ran beside it.
+            row["machine"] = (
+                {**machine, "trainings_at_once": None} if first["score_only"] else machine
+            )
         results.append(row)
     return results
 
