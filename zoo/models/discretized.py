@@ -80,6 +80,10 @@ class UpsamplingDecoder(nn.Module):
 
     def forward(self, h: Tensor) -> Tensor:
         x = nn.functional.silu(self.linear(h)).unflatten(-1, self.coarse)
+        if self.K == 2 and self.training:
+            # The same values: the 2-D convolutions train about a third faster on channels-last
+            # activations, most of it in their backward pass, but run slower at batch 1.
+            x = x.contiguous(memory_format=torch.channels_last)
         for index, convolution in enumerate(self.convolutions):
             x = pixel_shuffle(convolution(x), self.K)
             if index < len(self.convolutions) - 1:
