@@ -7,15 +7,17 @@ training runs in its own process on one thread; `--jobs 2` runs two at once, one
 reported time is what one core takes. `--seeds` lists the seeds to train, with the same
 settings, to count runs whose loss became non-finite; every seed is scored, the table shows seed
 0's metrics and the gap's spread over seeds, and `--score-only` scores run folders an earlier
-run left. A run merges into the JSON: it replaces the rows of the datasets and families it
-trains, and adds its seeds to a row's earlier ones where the settings are the same, so the NaN
-count can grow in parts.
+run left (a rescored seed counts among the trained ones where its folder shows a run with the
+same settings that reached its end). A run merges into the JSON: it replaces the rows of the
+datasets and families it trains, and adds its seeds to a row's earlier ones where the settings
+are the same, so the NaN count can grow in parts.
 
     python benchmarks/train_families.py [--datasets scalar-k1 scalar-k2] [--families gmm flow]
     python benchmarks/train_families.py --families gmm --seeds 1 2 3 4
 """
 
 import argparse
+import dataclasses
 import json
 import multiprocessing
 import shutil
@@ -29,6 +31,7 @@ from rich.console import Console
 from rich.progress import Progress
 from rich.table import Table
 
+from zoo.checkpoint import CONFIG, LAST_STATE
 from zoo.data import build_dataset, load_recipe
 from zoo.evaluate import evaluate_run
 from zoo.machine import describe_machine
@@ -69,13 +72,17 @@ def run_one(task: dict[str, Any]) -> dict[str, Any]:
     r"""Trains (unless ``score_only``) and evaluates one family in a worker on one thread."""
     torch.set_num_threads(1)
     run = Path(task["runs"]) / f"{task['family']}.{task['dataset']}.seed{task['seed']}"
+    overrides, hyperparameters = SETTINGS[(task["family"], task["K"])]
+    config = TrainConfig(**{**overrides, "seed": task["seed"]})
     if task["score_only"]:
         # The time and epochs the run's own log recorded.
         log = (run / LOG).read_text().splitlines()
-        trained = {"train_seconds": json.loads(log[-1])["seconds"], "epochs": len(log)}
+        trained = {
+            "train_seconds": json.loads(log[-1])["seconds"],
+            "epochs": len(log),
+            "finished": finished(run, config),
+        }
     else:
-        overrides, hyperparameters = SETTINGS[(task["family"], task["K"])]
-        config = TrainConfig(**{**overrides, "seed": task["seed"]})
         # The benchmark's own folder from an earlier run of it, which this row replaces.
         shutil.rmtree(run, ignore_errors=True)
         start = time.perf_counter()
@@ -93,6 +100,18 @@ def run_one(task: dict[str, Any]) -> dict[str, Any]:
         trained = {"train_seconds": time.perf_counter() - start, "epochs": result.epochs}
     metrics = evaluate_run(run, plots=task["seed"] == 0)
     return {**task, **trained, "diverged": False, "metrics": metrics}
+
+
+def finished(run: Path, config: TrainConfig) -> bool:
+    r"""Whether a run folder holds a training with ``config`` that reached its end: the last
+    epoch of its schedule, or an early stop. A non-finite loss stops a run before either."""
+    training = json.loads((run / CONFIG).read_text())["training"]
+    state = json.loads((run / LAST_STATE).read_text())
+    settings = dataclasses.asdict(config)
+    same = {key: training.get(key) for key in settings} == settings
+    return same and (
+        state["epoch"] >= config.max_epochs or state["stale_epochs"] >= config.patience
+    )
 
 
 def main() -> None:
@@ -159,7 +178,9 @@ def summarise(done: list[dict], machine: dict) -> list[dict]:
             "dataset": name,
             "family": family,
             "settings": {"training": overrides, "hyperparameters": hyperparameters},
-            "seeds": sorted(r["seed"] for r in runs if not r["score_only"]),
+            "seeds": sorted(
+                r["seed"] for r in runs if not r["score_only"] or r.get("finished", False)
+            ),
             "diverged_seeds": sorted(r["seed"] for r in runs if r["diverged"]),
             "gaps": {
                 str(r["seed"]): r["metrics"]["nll"]["gap"]
