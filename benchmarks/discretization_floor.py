@@ -20,9 +20,9 @@ import numpy as np
 from rich.console import Console
 from rich.progress import track
 from rich.table import Table
-from train_families import RECIPES, dataset_folder
+from train_families import dataset_folder
 
-from zoo.data import Dataset, load_recipe
+from zoo.data import Dataset
 from zoo.metrics import Grid, grid_true_log_prob
 
 # Fine cells per dimension by K, a fourteenth of the narrowest mode's scale or less on the
@@ -79,8 +79,7 @@ def main() -> None:
     results = []
     for name in args.datasets:
         dataset = Dataset(dataset_folder(name, args.root))
-        K = load_recipe(RECIPES / f"{name}.toml").K
-        results += floor(dataset, args.bins, args.conditions, RESOLUTION[K])
+        results += floor(dataset, args.bins, args.conditions, RESOLUTION[dataset.K])
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps({"results": results}, indent=2))
 

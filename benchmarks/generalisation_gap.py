@@ -1,12 +1,12 @@
 """Whether a trained family is limited by its fit or by the data: its gap to the truth on
 training rows against test rows, and the test gap of ensembles of its seeds.
 
-Reads the run folders benchmarks/train_families.py leaves (<family>.<dataset>.seed<N>). For seed
-0 it gives the paired gap NLL_model - NLL_true on the first --rows training rows and on the test
-rows: a training gap far below the test gap means the model fits draws of the training set that
-the truth does not have. For m = 1 .. M seeds it gives the test gap of their equal-weight
-mixture, log (1/m) sum_i p_i: what averaging out the seeds' own variance buys. Rows where a
-bounded model gives -inf are left out, as in `zoo eval`. Prints a table and writes
+Reads the run folders benchmarks/train_families.py leaves, of the --seeds that have one. For
+the first it gives the paired gap NLL_model - NLL_true on the first --rows training rows and on
+the test rows: a training gap far below the test gap means the model fits draws of the training
+set that the truth does not have. For m = 1 .. M seeds it gives the test gap of their
+equal-weight mixture, log (1/m) sum_i p_i: what averaging out the seeds' own variance buys.
+Rows where a bounded model gives -inf are left out, as in `zoo eval`. Prints a table and writes
 benchmarks/results/generalisation_gap.json.
 
     python benchmarks/generalisation_gap.py [--datasets scalar-k1 scalar-k2] [--families gmm flow]
@@ -15,13 +15,13 @@ benchmarks/results/generalisation_gap.json.
 import argparse
 import json
 import math
-import re
 from pathlib import Path
 
 import numpy as np
 import torch
 from rich.console import Console
 from rich.table import Table
+from train_families import run_folder
 
 from zoo.checkpoint import load_model
 from zoo.data import Dataset
@@ -29,19 +29,8 @@ from zoo.evaluate import numpy_log_prob
 from zoo.metrics import nll_summary
 
 
-def seed_runs(runs: Path, family: str, dataset: str) -> list[Path]:
-    r"""The run folders of a family on a dataset, by seed."""
-    pattern = re.compile(rf"{re.escape(family)}\.{re.escape(dataset)}\.seed(\d+)")
-    found = {
-        int(match.group(1)): folder
-        for folder in runs.iterdir()
-        if (match := pattern.fullmatch(folder.name)) and (folder / "model.safetensors").is_file()
-    }
-    return [found[seed] for seed in sorted(found)]
-
-
 def gaps(folders: list[Path], rows: int) -> dict:
-    r"""Seed 0's training and test gaps, and the test gap of the first m seeds' mixture."""
+    r"""The first run's training and test gaps, and the test gap of the first m runs' mixture."""
     config = json.loads((folders[0] / "config.json").read_text())
     dataset = Dataset(Path(config["dataset"]["folder"]))
     train = dataset.split("train").load(truth=True)
@@ -77,6 +66,9 @@ def main() -> None:
     parser.add_argument(
         "--families", nargs="+", default=["gaussian", "gmm", "discretized", "flow"]
     )
+    parser.add_argument(
+        "--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4], help="the first is scored alone"
+    )
     parser.add_argument("--rows", type=int, default=10_000, help="training rows scored")
     parser.add_argument("--runs", type=Path, default=Path("benchmarks/runs"))
     parser.add_argument(
@@ -88,19 +80,21 @@ def main() -> None:
     results = []
     for dataset in args.datasets:
         for family in args.families:
-            folders = seed_runs(args.runs, family, dataset)
-            if folders and folders[0].name.endswith(".seed0"):
+            folders = [run_folder(args.runs, family, dataset, seed) for seed in args.seeds]
+            folders = [folder for folder in folders if (folder / "model.safetensors").is_file()]
+            if folders:
                 results.append(gaps(folders, args.rows))
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps({"results": results}, indent=2))
 
     table = Table(title="gap to the truth (nats): training rows, test rows, ensembles of seeds")
-    for column in ("dataset", "family", "train gap", "test gap", "test gap of 1 .. M seeds"):
+    for column in ("dataset", "family", "seeds", "train gap", "test gap", "test gap of 1 .. M"):
         table.add_column(column)
     for row in results:
         table.add_row(
             row["dataset"],
             row["family"],
+            " ".join(row["seeds"]),
             f"{row['train']['gap']:.4f} ± {row['train']['gap_se']:.4f}",
             f"{row['test']['gap']:.4f} ± {row['test']['gap_se']:.4f}",
             ", ".join(f"{e['gap']:.4f}" for e in row["ensembles"]),

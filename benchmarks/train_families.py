@@ -68,10 +68,15 @@ def dataset_folder(name: str, root: Path) -> Path:
     return build_dataset(recipe, root=root, workers=2, progress=False, cards_dir=None).folder
 
 
+def run_folder(runs: Path, family: str, dataset: str, seed: int) -> Path:
+    r"""The folder of one training of the benchmark."""
+    return runs / f"{family}.{dataset}.seed{seed}"
+
+
 def run_one(task: dict[str, Any]) -> dict[str, Any]:
     r"""Trains (unless ``score_only``) and evaluates one family in a worker on one thread."""
     torch.set_num_threads(1)
-    run = Path(task["runs"]) / f"{task['family']}.{task['dataset']}.seed{task['seed']}"
+    run = run_folder(Path(task["runs"]), task["family"], task["dataset"], task["seed"])
     overrides, hyperparameters = SETTINGS[(task["family"], task["K"])]
     config = TrainConfig(**{**overrides, "seed": task["seed"]})
     if task["score_only"]:
