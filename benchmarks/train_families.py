@@ -41,11 +41,11 @@ from zoo.train import LOG, TrainConfig, TrainingDiverged, train
 RECIPES = Path(__file__).parent.parent / "datasets"
 
 # (family, K) -> (optimisation settings, family hyper-parameters). The epochs are what fits the
-# 15-minute budget on one core (the discretized decoder at K = 2 costs about 60 s an epoch); the
-# gmm runs its whole cosine schedule, which gave it a lower gap than stopping early. Chosen on
-# seed 0's validation NLL: at K = 1 a 64-wide gmm encoder beat 32 and 128 (by less than the
-# spread over seeds); at K = 2 the gmm and the flow are limited by optimisation, and a peak
-# rate of 3e-3 beat 1e-3, as spline couplings beat affine ones.
+# 15-minute budget (the discretized decoder at K = 2 costs about 50 s an epoch on one thread,
+# 29 s on two); the gmm runs its whole cosine schedule, which gave it a lower gap than stopping
+# early. Chosen on seed 0's validation NLL: at K = 1 a 64-wide gmm encoder beat 32 and 128 (by
+# less than the spread over seeds); at K = 2 a peak rate of 3e-3 beat 1e-3, as spline
+# couplings beat affine ones.
 SETTINGS: dict[tuple[str, int], tuple[dict[str, Any], dict[str, Any]]] = {
     ("fixed-gaussian", 1): ({}, {}),
     ("fixed-gaussian", 2): ({}, {}),
