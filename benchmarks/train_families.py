@@ -183,9 +183,7 @@ def summarise(done: list[dict], machine: dict) -> list[dict]:
             "dataset": name,
             "family": family,
             "settings": {"training": overrides, "hyperparameters": hyperparameters},
-            "seeds": sorted(
-                r["seed"] for r in runs if not r["score_only"] or r.get("finished", False)
-            ),
+            "seeds": sorted(r["seed"] for r in runs if not r["score_only"] or r["finished"]),
             "diverged_seeds": sorted(r["seed"] for r in runs if r["diverged"]),
             "gaps": {
                 str(r["seed"]): r["metrics"]["nll"]["gap"]

@@ -194,6 +194,20 @@ def test_hyperparameters_rebuild_the_model(K):
         torch.testing.assert_close(copy.log_prob(x, eps), m.log_prob(x, eps))
 
 
+@pytest.mark.parametrize("K, bins", [(1, 16), (2, 16), (3, 8)])
+def test_training_and_inference_layouts_give_the_same_density(K, bins):
+    # At K = 2 training runs the decoder on channels-last activations, inference does not.
+    m = model(K, bins)
+    x = conditions(m, 64)
+    eps = torch.rand(64, K) * (torch.tensor(UPPER[:K]) - torch.tensor(LOWER[:K])) + torch.tensor(
+        LOWER[:K]
+    )
+    with torch.no_grad():
+        training = m.train().log_prob(x, eps)
+        inference = m.eval().log_prob(x, eps)
+    torch.testing.assert_close(training, inference, atol=1e-5, rtol=1e-5)
+
+
 def test_pixel_shuffle_moves_each_channel_to_its_sub_cell():
     from zoo.models.discretized import pixel_shuffle
 
