@@ -30,7 +30,6 @@ from zoo.metrics import Grid, grid_true_log_prob
 # from 0.0109 to 0.0104 nats.
 RESOLUTION = {1: 4096, 2: 1024}
 ROWS_PER_PASS = {1: 256, 2: 1}
-TRUTH = ("weight", "loc", "scale", "skew", "kurtosis", "rotation")
 
 
 def floor(dataset: Dataset, bins: list[int], conditions: int, resolution: int) -> list[dict]:
@@ -44,7 +43,7 @@ def floor(dataset: Dataset, bins: list[int], conditions: int, resolution: int) -
     passes = range(0, conditions, ROWS_PER_PASS[dataset.K])
     for start in track(passes, description=f"{dataset.identifier} floors"):
         chunk = slice(start, min(start + ROWS_PER_PASS[dataset.K], conditions))
-        log_density = grid_true_log_prob({key: arrays[key][chunk] for key in TRUTH}, fine)
+        log_density = grid_true_log_prob({k: v[chunk] for k, v in arrays.items()}, fine)
         mass = np.exp(log_density) * fine.volume
         for index, (grid, cell) in enumerate(zip(grids, cells, strict=True)):
             # Cells the truth gives no mass add nothing (rather than 0 * inf).

@@ -23,7 +23,7 @@ from rich.console import Console
 from rich.table import Table
 from train_families import run_folder
 
-from zoo.checkpoint import load_model
+from zoo.checkpoint import MODEL, load_config, load_model
 from zoo.data import Dataset
 from zoo.evaluate import numpy_log_prob
 from zoo.metrics import nll_summary
@@ -31,7 +31,7 @@ from zoo.metrics import nll_summary
 
 def gaps(folders: list[Path], rows: int) -> dict:
     r"""The first run's training and test gaps, and the test gap of the first m runs' mixture."""
-    config = json.loads((folders[0] / "config.json").read_text())
+    config = load_config(folders[0])
     dataset = Dataset(Path(config["dataset"]["folder"]))
     train = dataset.split("train").load(truth=True)
     test = dataset.split("test").load(truth=True)
@@ -81,7 +81,7 @@ def main() -> None:
     for dataset in args.datasets:
         for family in args.families:
             folders = [run_folder(args.runs, family, dataset, seed) for seed in args.seeds]
-            folders = [folder for folder in folders if (folder / "model.safetensors").is_file()]
+            folders = [folder for folder in folders if (folder / MODEL).is_file()]
             if folders:
                 results.append(gaps(folders, args.rows))
     args.json.parent.mkdir(parents=True, exist_ok=True)
