@@ -202,6 +202,19 @@ def test_coupling_masks(K):
     assert split.sum() == K * (K - 1)  # every pair of dimensions is split by some coupling
 
 
+@pytest.mark.parametrize("coupling", COUPLINGS)
+@pytest.mark.parametrize("K", [2, 3])
+def test_couplings_pass_the_kept_dimensions_through(K, coupling):
+    f = model(K, coupling=coupling)
+    h = f.encode(conditions(64))
+    y = torch.randn(64, K)
+    for layer in f.layers[:-1]:
+        kept = layer.mask.bool()
+        for z in (layer(y, h), layer.inverse(y, h)[0]):
+            assert torch.equal(z[:, kept], y[:, kept])
+            assert not torch.isclose(z[:, ~kept], y[:, ~kept]).any()
+
+
 @pytest.fixture
 def one_thread():
     r"""Tiny tensors gain nothing from intra-op threads, which only wait on busy cores."""

@@ -72,7 +72,8 @@ class ConditionalAffine(nn.Module):
     def inverse(self, y: Tensor, h: Tensor) -> tuple[Tensor, Tensor]:
         r"""Maps :math:`y` towards the latent; returns it and :math:`\log |\det dz / dy|`."""
         shift, log_scale = self._shift_log_scale(h)
-        return (y - shift) * torch.exp(-log_scale), -log_scale.sum(dim=-1)
+        log_inverse_scale = -log_scale
+        return (y - shift) * torch.exp(log_inverse_scale), log_inverse_scale.sum(dim=-1)
 
 
 class _Coupling(nn.Module):
@@ -99,9 +100,16 @@ class _Coupling(nn.Module):
         nn.init.zeros_(self.hyper[-1].weight)
         nn.init.zeros_(self.hyper[-1].bias)
 
+    def hidden_features(self, y: Tensor, h: Tensor) -> Tensor:
+        r"""The MLP's last hidden layer from the kept dimensions of ``y`` and features ``h``."""
+        # The mask multiplies the weight's columns rather than y: the same products, and in an
+        # exported graph a constant rather than one more operation on every call.
+        first = nn.functional.linear(y, self.value.weight * self.mask, self.value.bias)
+        return self.hyper[:-1](first + self.condition(h))
+
     def conditioner(self, y: Tensor, h: Tensor) -> Tensor:
         r"""The transform's parameters from the kept dimensions of ``y`` and features ``h``."""
-        return self.hyper(self.value(self.mask * y) + self.condition(h))
+        return self.hyper[-1](self.hidden_features(y, h))
 
 
 class AffineCoupling(_Coupling):
@@ -125,21 +133,30 @@ class AffineCoupling(_Coupling):
     def __init__(self, mask: Tensor, features: int, hidden: int) -> None:
         super().__init__(mask, features, hidden, 2 * mask.numel())
 
-    def _shift_log_scale(self, y: Tensor, h: Tensor) -> tuple[Tensor, Tensor]:
-        shift, raw = self.conditioner(y, h).chunk(2, dim=-1)
-        free = 1 - self.mask
-        return free * shift, free * _soft_clamp(raw, COUPLING_BOUND)
+    def _shift_squashed(self, y: Tensor, h: Tensor) -> tuple[Tensor, Tensor]:
+        r"""The shift and :math:`\tanh(r / 3)`, both zero on the kept dimensions."""
+        # The last layer's rows are scaled by the mask's complement, and those of r by 1 / 3 as
+        # well: the kept dimensions' outputs are exactly zero, so no product with the mask
+        # follows, and the soft clamp's division is part of the weights.
+        last = self.hyper[-1]
+        rows = torch.cat([1 - self.mask, (1 - self.mask) / COUPLING_BOUND])
+        out = nn.functional.linear(
+            self.hidden_features(y, h), last.weight * rows[:, None], last.bias * rows
+        )
+        shift, raw = out.chunk(2, dim=-1)
+        return shift, torch.tanh(raw)
 
     def forward(self, z: Tensor, h: Tensor) -> Tensor:
         r"""Maps :math:`z` :math:`(*, K)` towards the data given features ``h``
         (broadcastable)."""
-        shift, log_scale = self._shift_log_scale(z, h)
-        return z * torch.exp(log_scale) + shift
+        shift, squashed = self._shift_squashed(z, h)
+        return z * torch.exp(COUPLING_BOUND * squashed) + shift
 
     def inverse(self, y: Tensor, h: Tensor) -> tuple[Tensor, Tensor]:
         r"""Maps :math:`y` towards the latent; returns it and :math:`\log |\det dz / dy|`."""
-        shift, log_scale = self._shift_log_scale(y, h)
-        return (y - shift) * torch.exp(-log_scale), -log_scale.sum(dim=-1)
+        shift, squashed = self._shift_squashed(y, h)
+        log_inverse_scale = -COUPLING_BOUND * squashed
+        return (y - shift) * torch.exp(log_inverse_scale), log_inverse_scale.sum(dim=-1)
 
 
 class SplineCoupling(_Coupling):
