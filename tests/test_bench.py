@@ -1,5 +1,6 @@
 """zoo bench: the table's rows, the TRN frame, the targets, the torch column and the CLI."""
 
+import itertools
 import json
 import shutil
 
@@ -8,7 +9,7 @@ import torch
 from export_cases import exports
 from rich.console import Console
 
-from zoo.bench import FRAME_SAMPLES, FRAME_SURFACES, bench, bench_table
+from zoo.bench import FRAME_SAMPLES, FRAME_SURFACES, ROUNDS, _interleaved, bench, bench_table
 from zoo.cli import run
 
 
@@ -42,6 +43,15 @@ def test_every_graph_both_engines_and_the_targets(exported):
     text = _text(results)
     for expected in ("log_prob", "params", "TRN grid_log_prob", "batch-1 log_prob median"):
         assert expected in text
+
+
+def test_engines_are_timed_in_alternating_rounds():
+    order = []
+    ours, theirs = _interleaved(
+        lambda: order.append("onnxruntime"), lambda: order.append("torch"), 0.0, warmup=1
+    )
+    assert [engine for engine, _ in itertools.groupby(order)] == ["onnxruntime", "torch"] * ROUNDS
+    assert len(ours) == len(theirs) == 3 * ROUNDS
 
 
 def test_flow_frame_samples_and_image_frame_uses_the_image(exported):

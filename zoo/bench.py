@@ -33,6 +33,8 @@ SURFACE = (32, 32)
 r"""The pixels of a surface for vector-conditioned models; image models use their image."""
 FRAME_SAMPLES = 1000
 r"""Samples per surface of the flow's TRN frame."""
+ROUNDS = 5
+r"""Alternating rounds of onnxruntime and torch calls in each measurement."""
 TARGETS = {
     "log_prob_batch1_us": 50.0,
     "speedup_batch1": 3.0,
@@ -130,6 +132,24 @@ def _calls(
     return runtime, eager
 
 
+def _interleaved(
+    runtime: Callable[[], object],
+    eager: Callable[[], object] | None,
+    seconds: float,
+    warmup: int = 5,
+) -> tuple[np.ndarray, np.ndarray | None]:
+    r"""The call times of onnxruntime and torch, measured in :data:`ROUNDS` alternating rounds
+    of ``seconds / ROUNDS`` each and pooled, so that a slow spell of a shared host falls on both
+    engines alike rather than on whichever was being timed."""
+    ours, theirs = [], []
+    for index in range(ROUNDS):
+        first = warmup if index == 0 else 1
+        ours.append(timings(runtime, seconds / ROUNDS, warmup=first))
+        if eager is not None:
+            theirs.append(timings(eager, seconds / ROUNDS, warmup=first))
+    return np.concatenate(ours), np.concatenate(theirs) if eager is not None else None
+
+
 def _latency(times: np.ndarray) -> dict[str, float]:
     return {
         "median_us": float(np.median(times) * 1e6),
@@ -147,7 +167,8 @@ def bench(
         export: A folder written by ``zoo export --onnx``.
         threads: Threads of onnxruntime (intra-op) and of torch.
         torch_eager: Whether to time the torch model too, when its run folder is here.
-        seconds: Time spent on each measurement (at least 3 calls each).
+        seconds: Time spent on each engine's measurement, in :data:`ROUNDS` rounds that
+            alternate with the other engine's (at least 3 calls a round).
 
     Returns:
         The results: ``graphs`` (latency at batch 1, throughput at batch 1,024, each for
@@ -192,8 +213,7 @@ def _measure(
         row: dict[str, Any] = {"graph": graph}
         for batch in BATCHES:
             runtime, eager = _calls(graph, model, network, *_inputs(model, batch, rng))
-            ours = timings(runtime, seconds)
-            theirs = timings(eager, seconds) if eager is not None else None
+            ours, theirs = _interleaved(runtime, eager, seconds)
             if batch == 1:
                 row["batch1"] = {
                     "onnxruntime": _latency(ours),
@@ -219,8 +239,7 @@ def _measure(
         cases.append(("sample", grid, FRAME_SAMPLES))
     for graph, eps, n in cases:
         runtime, eager = _calls(graph, model, network, x, eps, n)
-        ours = timings(runtime, 2 * seconds, warmup=2)
-        theirs = timings(eager, 2 * seconds, warmup=2) if eager is not None else None
+        ours, theirs = _interleaved(runtime, eager, 2 * seconds, warmup=2)
         frames.append(
             {
                 "operation": graph,
