@@ -104,8 +104,11 @@ class _Coupling(nn.Module):
         r"""The MLP's last hidden layer from the kept dimensions of ``y`` and features ``h``."""
         # The mask multiplies the weight's columns rather than y: the same products, and in an
         # exported graph a constant rather than one more operation on every call.
-        first = nn.functional.linear(y, self.value.weight * self.mask, self.value.bias)
-        return self.hyper[:-1](first + self.condition(h))
+        x = nn.functional.linear(y, self.value.weight * self.mask, self.value.bias)
+        x = x + self.condition(h)
+        for index in range(len(self.hyper) - 1):
+            x = self.hyper[index](x)
+        return x
 
     def conditioner(self, y: Tensor, h: Tensor) -> Tensor:
         r"""The transform's parameters from the kept dimensions of ``y`` and features ``h``."""
@@ -132,16 +135,20 @@ class AffineCoupling(_Coupling):
 
     def __init__(self, mask: Tensor, features: int, hidden: int) -> None:
         super().__init__(mask, features, hidden, 2 * mask.numel())
+        # The last layer's rows are scaled by the mask's complement, and those of the raw
+        # log-scale r by 1 / 3 as well: the kept dimensions' outputs are exactly zero, so no
+        # product with the mask follows, and the soft clamp's division is part of the weights.
+        scale = torch.cat([1 - mask, (1 - mask) / COUPLING_BOUND])
+        self.register_buffer("row_scale", scale, persistent=False)
+        self.register_buffer("weight_row_scale", scale[:, None].clone(), persistent=False)
 
     def _shift_squashed(self, y: Tensor, h: Tensor) -> tuple[Tensor, Tensor]:
         r"""The shift and :math:`\tanh(r / 3)`, both zero on the kept dimensions."""
-        # The last layer's rows are scaled by the mask's complement, and those of r by 1 / 3 as
-        # well: the kept dimensions' outputs are exactly zero, so no product with the mask
-        # follows, and the soft clamp's division is part of the weights.
         last = self.hyper[-1]
-        rows = torch.cat([1 - self.mask, (1 - self.mask) / COUPLING_BOUND])
         out = nn.functional.linear(
-            self.hidden_features(y, h), last.weight * rows[:, None], last.bias * rows
+            self.hidden_features(y, h),
+            last.weight * self.weight_row_scale,
+            last.bias * self.row_scale,
         )
         shift, raw = out.chunk(2, dim=-1)
         return shift, torch.tanh(raw)
