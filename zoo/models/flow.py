@@ -120,8 +120,9 @@ class AffineCoupling(_Coupling):
     the others are scaled by :math:`\exp(s)`, :math:`|s| < 3`, and shifted, where :math:`s`
     and the shift are an MLP of the kept dimensions and the encoded condition.
 
-    The split is a multiplication by the float mask (no indexing), and the MLP's last layer
-    starts at zero, so the coupling starts as the identity.
+    The split multiplies the MLP's weights by the float mask (no indexing): the columns of its
+    first layer, so that it sees only the kept dimensions, and the rows of its last, so that it
+    moves only the others. That layer starts at zero, so the coupling starts as the identity.
 
     Arguments:
         mask: The mask, with shape :math:`(K,)`; see :func:`coupling_mask`.
@@ -139,16 +140,16 @@ class AffineCoupling(_Coupling):
         # log-scale r by 1 / 3 as well: the kept dimensions' outputs are exactly zero, so no
         # product with the mask follows, and the soft clamp's division is part of the weights.
         scale = torch.cat([1 - mask, (1 - mask) / COUPLING_BOUND])
-        self.register_buffer("row_scale", scale, persistent=False)
-        self.register_buffer("weight_row_scale", scale[:, None].clone(), persistent=False)
+        self.register_buffer("bias_scale", scale, persistent=False)
+        self.register_buffer("weight_scale", scale[:, None].clone(), persistent=False)
 
     def _shift_squashed(self, y: Tensor, h: Tensor) -> tuple[Tensor, Tensor]:
         r"""The shift and :math:`\tanh(r / 3)`, both zero on the kept dimensions."""
         last = self.hyper[-1]
         out = nn.functional.linear(
             self.hidden_features(y, h),
-            last.weight * self.weight_row_scale,
-            last.bias * self.row_scale,
+            last.weight * self.weight_scale,
+            last.bias * self.bias_scale,
         )
         shift, raw = out.chunk(2, dim=-1)
         return shift, torch.tanh(raw)
