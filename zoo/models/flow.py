@@ -139,17 +139,16 @@ class AffineCoupling(_Coupling):
         # The last layer's rows are scaled by the mask's complement, and those of the raw
         # log-scale r by 1 / 3 as well: the kept dimensions' outputs are exactly zero, so no
         # product with the mask follows, and the soft clamp's division is part of the weights.
-        scale = torch.cat([1 - mask, (1 - mask) / COUPLING_BOUND])
-        self.register_buffer("bias_scale", scale, persistent=False)
-        self.register_buffer("weight_scale", scale[:, None].clone(), persistent=False)
+        row_scale = torch.cat([1 - mask, (1 - mask) / COUPLING_BOUND])
+        self.register_buffer("row_scale", row_scale, persistent=False)
 
     def _shift_squashed(self, y: Tensor, h: Tensor) -> tuple[Tensor, Tensor]:
         r"""The shift and :math:`\tanh(r / 3)`, both zero on the kept dimensions."""
         last = self.hyper[-1]
         out = nn.functional.linear(
             self.hidden_features(y, h),
-            last.weight * self.weight_scale,
-            last.bias * self.bias_scale,
+            last.weight * self.row_scale[:, None],
+            last.bias * self.row_scale,
         )
         shift, raw = out.chunk(2, dim=-1)
         return shift, torch.tanh(raw)
