@@ -50,11 +50,11 @@ CASES = {
     "gmm-image": ("image", "gmm", {**SMALL, "components": 2}),
 }
 GRAPHS = {
-    "fixed-gaussian": {"log_prob", "grid_log_prob", "sample", "params"},
-    "gaussian": {"log_prob", "grid_log_prob", "sample", "params"},
-    "gmm": {"log_prob", "grid_log_prob", "sample", "params"},
-    "discretized": {"log_prob", "grid_log_prob", "sample", "bin_probs"},
-    "flow": {"log_prob", "grid_log_prob", "sample"},
+    "fixed-gaussian": {"log_prob", "grid_log_prob", "set_log_prob", "sample", "params"},
+    "gaussian": {"log_prob", "grid_log_prob", "set_log_prob", "sample", "params"},
+    "gmm": {"log_prob", "grid_log_prob", "set_log_prob", "sample", "params"},
+    "discretized": {"log_prob", "grid_log_prob", "set_log_prob", "sample", "bin_probs"},
+    "flow": {"log_prob", "grid_log_prob", "set_log_prob", "sample"},
 }
 FAST = TrainConfig(max_epochs=2, batch_size=200, learning_rate=3e-3, warmup_epochs=1)
 

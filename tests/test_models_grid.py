@@ -1,4 +1,4 @@
-"""Every family's grid_log_prob equals its log_prob row by row."""
+"""Every family's grid_log_prob and set_log_prob equal its log_prob row by row."""
 
 import pytest
 import torch
@@ -23,3 +23,22 @@ def test_grid_log_prob_agrees_with_log_prob(family, K):
     rows = model.log_prob(x.repeat_interleave(7, 0), eps.repeat(5, 1)).reshape(5, 7)
     assert grid.shape == (5, 7)
     torch.testing.assert_close(grid, rows, rtol=1e-10, atol=1e-10)
+
+
+@pytest.mark.parametrize("family", list(FAMILIES))
+@pytest.mark.parametrize("K", [1, 2])
+def test_set_log_prob_agrees_with_log_prob(family, K):
+    torch.manual_seed(1)
+    spec = DataSpec(K=K, condition_shape=(3,), lower=(-2.0,) * K, upper=(2.5,) * K)
+    model = family_class(family)(spec).double().eval()
+    with torch.no_grad():
+        for parameter in model.parameters():
+            parameter.add_(0.3 * torch.randn_like(parameter))
+    x = torch.randn(5, 3, dtype=torch.float64)
+    # Each condition its own residuals, unlike grid_log_prob's shared ones.
+    eps = 3 * torch.rand(5, 7, K, dtype=torch.float64) - 1.5
+    eps[2, 0] = 3.0  # outside the bounds: -inf for the discretized family
+    sets = model.set_log_prob(x, eps)
+    rows = model.log_prob(x.repeat_interleave(7, 0), eps.reshape(35, K)).reshape(5, 7)
+    assert sets.shape == (5, 7)
+    torch.testing.assert_close(sets, rows, rtol=1e-10, atol=1e-10)

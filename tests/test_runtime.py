@@ -42,6 +42,13 @@ def _close(got, want):
     np.testing.assert_allclose(got[finite], want[finite], rtol=1e-5, atol=1e-4)
 
 
+def _set_rows(network, x, eps):
+    r"""log_prob of condition x[5 i] with residuals eps[5 i : 5 i + 5], as (8, 5)."""
+    with torch.no_grad():
+        x = torch.from_numpy(x[::5]).repeat_interleave(5, 0)
+        return network.log_prob(x, torch.from_numpy(eps)).numpy().reshape(8, 5)
+
+
 @pytest.mark.parametrize("case", list(CASES))
 def test_log_densities_equal_torch(built, case):
     runtime, network, x, eps = _pair(built, case)
@@ -50,6 +57,8 @@ def test_log_densities_equal_torch(built, case):
         grid = network.grid_log_prob(torch.from_numpy(x[:6]), torch.from_numpy(eps)).numpy()
     _close(runtime.log_prob(x, eps), want)
     _close(runtime.grid_log_prob(x[:6], eps), grid)
+    # Each of 8 conditions its own 5 residuals: the rows of log_prob, regrouped.
+    _close(runtime.set_log_prob(x[::5], eps.reshape(8, 5, -1)), _set_rows(network, x, eps))
     # Lists and float64 are coerced to float32.
     _close(runtime.log_prob(x.astype(np.float64).tolist(), eps.astype(np.float64)), want)
     if CASES[case][1] == "discretized":
@@ -181,6 +190,16 @@ def test_bad_inputs_are_one_clear_error(built):
         (lambda: runtime.log_prob([["a"]], eps[:1]), "condition must be an array of numbers"),
         (lambda: runtime.log_prob(x[:0], eps[:0]), "condition is empty"),
         (lambda: runtime.grid_log_prob(x, eps[:, :1]), r"residual must have shape \(B, 2\)"),
+        (
+            lambda: runtime.set_log_prob(x, eps),
+            r"residual must have shape \(40, G, 2\), G ≥ 1 residuals .*; got \(40, 2\)",
+        ),
+        (lambda: runtime.set_log_prob(x[:4], eps[:8].reshape(2, 4, 2)), r"got \(2, 4, 2\)"),
+        (lambda: runtime.set_log_prob(x[:2], np.zeros((2, 0, 2))), r"got \(2, 0, 2\)"),
+        (
+            lambda: runtime.set_log_prob(x[:1], infinite[None, :3]),
+            "residual holds NaN or infinite values",
+        ),
         (lambda: runtime.sample(x, 0), "n must be a positive integer"),
         (lambda: runtime.sample(x, 2.5), "n must be a positive integer"),
         (lambda: runtime.sample_from_noise(x, *runtime.noise(40, 3)[:2]), "takes 3 noise"),

@@ -135,9 +135,10 @@ class DensityModel:
     r"""An exported conditional density :math:`p(\epsilon \mid x)`, run by onnxruntime.
 
     The interface of the torch model: :meth:`log_prob`, :meth:`grid_log_prob`,
-    :meth:`sample`, and :meth:`params` (Gaussian families) or :meth:`bin_probs`
-    (discretized). Inputs are raw, un-normalised conditions :math:`(B, *C)` and residuals
-    :math:`(B, K)`; anything convertible to float32 arrays is accepted.
+    :meth:`set_log_prob`, :meth:`sample`, and :meth:`params` (Gaussian families) or
+    :meth:`bin_probs` (discretized). Inputs are raw, un-normalised conditions
+    :math:`(B, *C)` and residuals :math:`(B, K)`; anything convertible to float32 arrays is
+    accepted.
 
     Use :meth:`load`; the constructor takes what it has checked.
 
@@ -270,6 +271,23 @@ class DensityModel:
         x = self._condition(x)
         eps = self._residual(eps, None)
         return self._run("grid_log_prob", {"condition": x, "residual": eps})[0]
+
+    def set_log_prob(self, x: Any, eps: Any) -> np.ndarray:
+        r"""Log densities :math:`(B, G)` of each condition's own residuals: conditions ``x``
+        :math:`(B, *C)`, residuals ``eps`` :math:`(B, G, K)`, each condition encoded once: a
+        frame's landmark surfaces, each against every position hypothesis of a filter."""
+        x = self._condition(x)
+        try:
+            shape = np.shape(eps)
+        except ValueError:
+            shape = ()
+        if len(shape) != 3 or shape[0] != len(x) or shape[2] != self.K or shape[1] == 0:
+            raise InputError(
+                f"residual must have shape ({len(x)}, G, {self.K}), G ≥ 1 residuals for each "
+                f"of the {len(x)} conditions; got {shape}"
+            )
+        eps = self._array(eps, "residual", shape[1:], rows=len(x))
+        return self._run("set_log_prob", {"condition": x, "residual": eps})[0]
 
     def noise(
         self, batch: int, n: int, seed: int | np.random.Generator | None = None

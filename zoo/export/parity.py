@@ -108,7 +108,7 @@ def probe_inputs(
 
     ``log_prob``, ``params`` and ``bin_probs`` take ``batch`` rows; ``grid_log_prob`` takes
     a grid of ``batch / 10`` residuals under 10 conditions (one residual and one condition
-    for a batch under 100); ``sample`` draws 4 samples for each of ``batch / 4`` conditions
+    for a batch under 100), and ``set_log_prob`` as many, each condition its own; ``sample`` draws 4 samples for each of ``batch / 4`` conditions
     (one for a batch under 8).
     """
     generator = torch.Generator().manual_seed(seed + out_of_bounds)
@@ -118,6 +118,13 @@ def probe_inputs(
         return (
             _conditions(model, conditions, far, generator),
             _residuals(model, batch // conditions, out_of_bounds, generator),
+        )
+    if spec.name == "set_log_prob":
+        conditions = 10 if batch >= 100 else 1
+        residuals = _residuals(model, batch, out_of_bounds, generator)
+        return (
+            _conditions(model, conditions, far, generator),
+            residuals.reshape(conditions, batch // conditions, model.K),
         )
     if spec.name == "sample":
         rows, n = (batch // 4, 4) if batch >= 8 else (batch, 1)

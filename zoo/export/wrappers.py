@@ -4,7 +4,8 @@ The exporter traces a module's ``forward``; these wrappers give every operation 
 own ``forward`` with named tensor arguments (no ``*args``, which the exporter cannot name), and
 :func:`graph_specs` says which graphs a family has, with the names, shapes and distributions of
 their inputs and outputs. Shapes name their dynamic axes: ``batch`` (conditions), ``grid``
-(residuals shared by every condition) and ``samples`` (draws per condition).
+(residuals shared by every condition, or each condition's own) and ``samples`` (draws per
+condition).
 """
 
 __all__ = [
@@ -17,6 +18,7 @@ __all__ = [
     "SampleBins",
     "SampleMixture",
     "SampleNormal",
+    "SetLogProb",
     "TensorSpec",
     "graph_specs",
 ]
@@ -82,6 +84,14 @@ class GridLogProb(_Wrapper):
         return self.model.grid_log_prob(condition, residual)
 
 
+class SetLogProb(_Wrapper):
+    r"""``set_log_prob(condition, residual)``: each condition of :math:`(B, *C)` with its own
+    residuals :math:`(B, G, K)`, to :math:`(B, G)`; each condition is encoded once."""
+
+    def forward(self, condition: Tensor, residual: Tensor) -> Tensor:
+        return self.model.set_log_prob(condition, residual)
+
+
 class Params(_Wrapper):
     r"""``params(condition)``: the mixture outputs of :data:`PARAMS` in order."""
 
@@ -143,7 +153,7 @@ def _noise(family: str, K: int) -> tuple[type[_Wrapper], tuple[NoiseSpec, ...]]:
 def graph_specs(model: DensityModel) -> list[GraphSpec]:
     r"""The graphs of a model's family, in export order.
 
-    Every family has ``log_prob``, ``grid_log_prob`` and ``sample``; the Gaussian families add
+    Every family has ``log_prob``, ``grid_log_prob``, ``set_log_prob`` and ``sample``; the Gaussian families add
     ``params`` and the discretized family ``bin_probs``.
 
     Raises:
@@ -163,6 +173,12 @@ def graph_specs(model: DensityModel) -> list[GraphSpec]:
             "grid_log_prob",
             GridLogProb(model),
             (condition, TensorSpec("residual", ("grid", K))),
+            (TensorSpec("log_prob", ("batch", "grid")),),
+        ),
+        GraphSpec(
+            "set_log_prob",
+            SetLogProb(model),
+            (condition, TensorSpec("residual", ("batch", "grid", K))),
             (TensorSpec("log_prob", ("batch", "grid")),),
         ),
         GraphSpec(

@@ -135,6 +135,12 @@ class DensityModel(nn.Module):
         makes grid metrics affordable with an image encoder."""
         raise NotImplementedError
 
+    def set_log_prob(self, x: Tensor, eps: Tensor) -> Tensor:
+        r"""Log density of each condition's own set of residuals: conditions :math:`(C, *C_x)`,
+        residuals :math:`(C, G, K)`, returns :math:`(C, G)`. Each condition is encoded once:
+        the landmarks of a frame, each against every position hypothesis of a filter."""
+        raise NotImplementedError
+
     def forward(self, x: Tensor, eps: Tensor) -> Tensor:
         r""":meth:`log_prob`, so that wrappers such as DistributedDataParallel can call it."""
         return self.log_prob(x, eps)

@@ -174,6 +174,12 @@ class Discretized(DensityModel):
         inside = ((eps >= self.lower) & (eps <= self.upper)).all(dim=-1)
         return torch.where(inside, log_p - torch.log(self.bin_width).sum(), -torch.inf)
 
+    def set_log_prob(self, x: Tensor, eps: Tensor) -> Tensor:
+        log_p = torch.log_softmax(self.decoder(self.encode(x)).flatten(1), dim=-1)
+        log_p = log_p.gather(-1, self.bin_index(eps))
+        inside = ((eps >= self.lower) & (eps <= self.upper)).all(dim=-1)
+        return torch.where(inside, log_p - torch.log(self.bin_width).sum(), -torch.inf)
+
     def noise(
         self, batch: int, n: int, generator: torch.Generator | None = None
     ) -> tuple[Tensor, Tensor]:

@@ -54,6 +54,9 @@ class Gaussian(DensityModel):
         parameters = (t.unsqueeze(1) for t in self.gaussian(x))
         return ldl_log_prob(self.standardise(eps), *parameters) + self.log_jacobian()
 
+    # (C, 1, ...) parameters broadcast against (C, G, K) residuals as against shared (G, K) ones.
+    set_log_prob = grid_log_prob
+
     def noise(self, batch: int, n: int, generator: torch.Generator | None = None) -> tuple[Tensor]:
         r"""Standard normal ``z`` :math:`(B, n, K)`."""
         std = self.residual_std

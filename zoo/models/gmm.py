@@ -67,6 +67,9 @@ class LDLMixture(DensityModel):
         parameters = (t.unsqueeze(1) for t in self.mixture(x))
         return self._log_density(*parameters, eps)
 
+    # (C, 1, ...) parameters broadcast against (C, G, K) residuals as against shared (G, K) ones.
+    set_log_prob = grid_log_prob
+
     def _log_density(
         self, log_weight: Tensor, mean: Tensor, lower_raw: Tensor, log_d: Tensor, eps: Tensor
     ) -> Tensor:
