@@ -218,6 +218,26 @@ def bench_command(
     console.print(f"wrote {path}")
 
 
+@app.command("fly")
+def fly_command(
+    flight: Annotated[Path, typer.Argument(help="Flight recipe TOML, e.g. flights/tiny.toml.")],
+    model: Annotated[
+        list[Path], typer.Option(help="An export folder (K = 2); repeat for more models.")
+    ],
+    out: Annotated[Path | None, typer.Option(help="Output folder [runs/fly.<flight>].")] = None,
+    particles: Annotated[int, typer.Option(help="Particles of the filter.")] = 1000,
+    stages: Annotated[int, typer.Option(help="Likelihood tempering stages per update.")] = 1,
+    seed: Annotated[int, typer.Option(help="Seed of the filter's randomness.")] = 0,
+) -> None:
+    r"""Fly every model in the loop of a simulated TRN flight, with dead reckoning beside."""
+    from zoo.estimators import FilterSettings, flight_table, fly
+
+    settings = FilterSettings(particles=particles, stages=stages, seed=seed)
+    results = fly(flight, model, out=out, settings=settings)
+    console.print(flight_table(results))
+    console.print(f"wrote {results['out']}/flight.json, tracks.png, errors.png and cdf.png")
+
+
 @app.command()
 def quickstart(
     out: Annotated[Path, typer.Option(help="Folder for datasets/ and runs/.")] = Path("."),

@@ -16,6 +16,9 @@ residual :math:`\epsilon` (true minus matched location, row then column). Per ro
    to sub-pixel and labels the match ``inlier``, ``outlier`` or ``multi-peak``
    (:data:`CLASSES`).
 
+Steps 2 to 4 are :func:`match_landmarks`, which a flight simulator calls on patches of a whole
+map (:mod:`zoo.estimators.flight`).
+
 With the defaults (:class:`TRNConfig`: 32 px template, 64 px window, true offsets within
 ±4 px, rotation within ±3°, scale within ±3%, the default terrain mix and camera effects) the
 rows have the densities that make the paper's TRN data hard, sparse, multimodal and of extreme
@@ -39,9 +42,11 @@ __all__ = [
     "CLASSES",
     "TERRAINS",
     "CameraEffects",
+    "LandmarkMatch",
     "SurfaceDraw",
     "SurfaceSimulator",
     "TRNConfig",
+    "match_landmarks",
     "ncc_surface",
     "read_terrain_image",
     "recentre",
@@ -53,5 +58,5 @@ from .config import TRNConfig
 from .image import read_terrain_image
 from .matching import CLASSES, recentre, refine
 from .ncc import ncc_surface
-from .source import SurfaceDraw, SurfaceSimulator
+from .source import LandmarkMatch, SurfaceDraw, SurfaceSimulator, match_landmarks
 from .terrain import TERRAINS

@@ -5,7 +5,7 @@ References:
     | (Section V: the similarity surface is the condition, the 2-D peak pixel error the residual)
 """
 
-__all__ = ["SurfaceDraw", "SurfaceSimulator"]
+__all__ = ["LandmarkMatch", "SurfaceDraw", "SurfaceSimulator", "match_landmarks"]
 
 from dataclasses import dataclass
 
@@ -30,6 +30,73 @@ from .terrain import TERRAINS, render_terrain
 # Rows simulated at a time: a block's map patches, 1.4 MB at P = 84, stay in a 2 MB L2 cache
 # (blocks of 128 run at half the speed). Part of the data's definition: it orders the draws.
 _BLOCK = 48
+
+
+@dataclass
+class LandmarkMatch:
+    r"""Landmark templates matched over the camera's search windows.
+
+    Arguments:
+        condition: Similarity surfaces re-centred on their peaks :math:`(n, C, C)`, float32.
+        match: Sub-pixel placement :math:`\hat d` of each template's top-left corner in its
+            window :math:`(n, 2)` (row, column), float64; :math:`(W - T) / 2` is the window
+            centre.
+        residual: True minus matched placement :math:`(W - T) / 2 + \tau - \hat d`
+            :math:`(n, 2)`, in pixels, float32.
+        match_class: Indices into :data:`zoo.trn.CLASSES` :math:`(n,)`, int8.
+    """
+
+    condition: np.ndarray
+    match: np.ndarray
+    residual: np.ndarray
+    match_class: np.ndarray
+
+
+def match_landmarks(
+    rng: np.random.Generator,
+    reference: np.ndarray,
+    scene: np.ndarray,
+    offset: np.ndarray,
+    angle: np.ndarray,
+    scale: np.ndarray,
+    config: TRNConfig,
+) -> LandmarkMatch:
+    r"""Matches landmarks: the camera's view of each window, NCC, re-centring and the class.
+
+    The template is the :math:`T \times T` centre of each reference patch; the camera sees the
+    :math:`W \times W` window of the scene patch with the landmark, at the patch centre, at the
+    true offset :math:`\tau` from the window centre, with the rotation and scale error and
+    ``config.effects`` (:func:`zoo.trn.camera.capture`: the only draws from ``rng``, and
+    the same whatever the patches and offsets). The surface is re-centred to
+    :math:`C \times C` (:attr:`TRNConfig.condition_size`) and its refined peak is the match.
+
+    Arguments:
+        rng: The random generator of the camera effects.
+        reference: Map patches :math:`(n, R, R)`, :math:`R - T` even, landmark at the centre.
+        scene: Scene patches :math:`(n, P, P)` at capture time, landmark at the centre, large
+            enough to hold the rotated, scaled and offset window (:attr:`TRNConfig.patch_size`
+            holds offsets up to ``config.max_offset``).
+        offset: True offsets :math:`\tau` :math:`(n, 2)` of the landmark from the window
+            centre, in pixels.
+        angle: Rotation errors :math:`(n,)` in radians.
+        scale: Scale factors :math:`(n,)`.
+        config: The template and window sizes, condition size and camera effects.
+
+    Returns:
+        The conditions, matches, residuals and match classes.
+    """
+    T, W = config.template_size, config.window_size
+    window = capture(rng, scene, W, offset, angle, scale, config.effects)
+    corner = (reference.shape[-1] - T) // 2
+    template = reference[:, corner : corner + T, corner : corner + T]
+
+    surface = ncc_surface(template, window)
+    C = config.condition_size
+    condition, peak = recentre(surface, C)
+    match = peak + refine(condition)
+    residual = ((W - T) / 2 + offset - match).astype(np.float32)
+    labels = classify(residual, condition[:, C // 2, C // 2], second_peak(surface, peak))
+    return LandmarkMatch(condition, match, residual, labels)
 
 
 @dataclass
@@ -131,23 +198,13 @@ class SurfaceSimulator:
 
     def _block(self, rng: np.random.Generator, n: int) -> SurfaceDraw:
         config = self.config
-        T, W, P = config.template_size, config.window_size, config.patch_size
         kinds = rng.choice(len(self.terrain_names), n, p=self.terrain_weights).astype(np.int8)
         reference, scene = self._patches(rng, kinds)
         offset = rng.uniform(-config.max_offset, config.max_offset, (n, 2))
         angle = np.radians(rng.uniform(-config.rotation, config.rotation, n))
         scale = 1 + rng.uniform(-config.scale, config.scale, n)
-        window = capture(rng, scene, W, offset, angle, scale, config.effects)
-        corner = (P - T) // 2
-        template = reference[:, corner : corner + T, corner : corner + T]
-
-        surface = ncc_surface(template, window)
-        condition, peak = recentre(surface, self.condition_shape[0])
-        match = peak + refine(condition)
-        residual = ((W - T) / 2 + offset - match).astype(np.float32)
-        c = self.condition_shape[0] // 2
-        labels = classify(residual, condition[:, c, c], second_peak(surface, peak))
-        return SurfaceDraw(condition, residual, labels, kinds)
+        match = match_landmarks(rng, reference, scene, offset, angle, scale, config)
+        return SurfaceDraw(match.condition, match.residual, match.match_class, kinds)
 
     @property
     def bounds(self) -> tuple[float, float]:

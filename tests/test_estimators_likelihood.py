@@ -1,0 +1,129 @@
+"""The landmark likelihood against row-wise log_prob, and the per-frame fix on known maxima."""
+
+import numpy as np
+import pytest
+from export_cases import CASES, exports
+
+from zoo.data import Dataset
+from zoo.errors import InputError
+from zoo.estimators import FixSearch, LandmarkLikelihood, frame_fix
+from zoo.runtime import DensityModel
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    return exports(tmp_path_factory)
+
+
+def _frame(built, case, landmarks=6, hypotheses=9, seed=0):
+    r"""A model and a frame whose residuals at ``truth`` are held-out test residuals."""
+    folders, exported = built
+    model = DensityModel.load(exported[case].folder)
+    test = Dataset.open(folders[CASES[case][0]]).split("test").load()
+    rng = np.random.default_rng(seed)
+    rows = rng.choice(len(test["residual"]), landmarks, replace=False)
+    truth = np.array([300.0, 410.0])
+    positions = rng.uniform(0, 1000, (landmarks, 2))
+    matches = positions - truth - test["residual"][rows]
+    particles = truth + rng.normal(0, 0.5, (hypotheses, 2))
+    return model, test["condition"][rows], positions, matches, particles
+
+
+@pytest.mark.parametrize(
+    "case", ["gmm-image", "gaussian", "discretized", "flow", "fixed-gaussian"]
+)
+def test_likelihood_is_the_sum_of_row_wise_log_prob(built, case):
+    model, conditions, positions, matches, particles = _frame(built, case)
+    likelihood = LandmarkLikelihood(model)
+    got = likelihood(conditions, positions, matches, particles)
+    want = np.zeros(len(particles))
+    for condition, position, match in zip(conditions, positions, matches, strict=True):
+        eps = (position - particles - match).astype(np.float32)
+        want += model.log_prob(np.repeat(condition[None], len(particles), 0), eps)
+    assert got.shape == (len(particles),)
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-4)
+    # At the truth, the residuals are the stored ones.
+    at_truth = likelihood.residuals(positions, matches, np.array([[300.0, 410.0]]))[:, 0]
+    np.testing.assert_allclose(positions - 0 - matches - [300.0, 410.0], at_truth, atol=1e-4)
+
+
+def test_a_landmark_impossible_everywhere_is_left_out(built):
+    model, conditions, positions, matches, particles = _frame(built, "discretized")
+    likelihood = LandmarkLikelihood(model)
+    kept = likelihood(conditions[1:], positions[1:], matches[1:], particles)
+    # Landmark 0 now matched 50 px away: beyond the bounds [-4, 4] under every hypothesis.
+    matches = matches.copy()
+    matches[0] += 50.0
+    assert np.isneginf(likelihood.per_landmark(conditions, positions, matches, particles)[0]).all()
+    np.testing.assert_allclose(likelihood(conditions, positions, matches, particles), kept)
+
+
+def test_models_that_do_not_fit_are_refused(built):
+    _, exported = built
+    with pytest.raises(InputError, match="K = 1 residuals; landmark matches have K = 2"):
+        LandmarkLikelihood(DensityModel.load(exported["flow-k1"].folder))
+    likelihood = LandmarkLikelihood(DensityModel.load(exported["gmm-image"].folder))
+    likelihood.check((8, 8))
+    with pytest.raises(InputError, match="takes 8×8 conditions, but the matches have 41×41"):
+        likelihood.check((41, 41))
+
+
+class _Analytic:
+    r"""A density of known form for the fix: each landmark a Gaussian of its own scale in the
+    centre and a broad Gaussian tail, weights (1 - tail, tail)."""
+
+    K, graphs, model_id, folder = 2, ("set_log_prob",), "analytic", "analytic"
+    condition_shape = (1,)
+
+    def __init__(self, tail):
+        self.tail = tail
+
+    def set_log_prob(self, x, eps):
+        sigma = x[:, 0, None].astype(np.float64)
+        squared = (eps.astype(np.float64) ** 2).sum(-1)
+        core = -0.5 * squared / sigma**2 - np.log(2 * np.pi * sigma**2)
+        if not self.tail:
+            return core
+        broad = -0.5 * squared / 100.0 - np.log(2 * np.pi * 100.0)
+        return np.logaddexp(np.log1p(-self.tail) + core, np.log(self.tail) + broad)
+
+
+def test_fix_finds_the_weighted_mean_of_gaussian_landmarks():
+    rng = np.random.default_rng(3)
+    L, truth = 30, np.array([1000.3, 2000.7])
+    sigma = rng.uniform(0.05, 0.5, L)
+    positions = rng.uniform(0, 4000, (L, 2))
+    residuals = rng.normal(0, 1, (L, 2)) * sigma[:, None]
+    matches = positions - truth - residuals
+    likelihood = LandmarkLikelihood(_Analytic(tail=0.0))
+    predicted = truth + [6.2, -9.4]
+    fix = frame_fix(likelihood, sigma[:, None], positions, matches, predicted)
+    # The maximiser of a sum of isotropic Gaussians: the precision-weighted mean.
+    own = positions - matches
+    weights = 1 / sigma**2
+    want = (weights[:, None] * own).sum(0) / weights.sum()
+    np.testing.assert_allclose(fix.position, want, atol=1 / 64)
+    assert fix.hypotheses == 33 * 33 + L + 2 * 17 * 17
+
+
+def test_fix_ignores_outliers_that_a_heavy_tail_explains():
+    rng = np.random.default_rng(4)
+    L, truth = 30, np.array([512.0, 640.0])
+    positions = rng.uniform(0, 2000, (L, 2))
+    residuals = rng.normal(0, 0.1, (L, 2))
+    residuals[:9] = rng.uniform(-15, 15, (9, 2))  # 30% false matches
+    matches = positions - truth - residuals
+    sigma = np.full((L, 1), 0.1)
+    fix = frame_fix(LandmarkLikelihood(_Analytic(tail=0.3)), sigma, positions, matches, truth)
+    inliers = (positions - matches)[9:].mean(0)
+    assert np.linalg.norm(fix.position - inliers) < 0.02
+    # Without the tail the outliers drag the fix far from the inliers.
+    plain = frame_fix(LandmarkLikelihood(_Analytic(tail=0.0)), sigma, positions, matches, truth)
+    assert np.linalg.norm(plain.position - inliers) > 0.5
+
+
+def test_fix_search_checks_its_settings():
+    with pytest.raises(ValueError, match="need 0 < step <= radius"):
+        FixSearch(radius=1.0, step=2.0)
+    with pytest.raises(ValueError, match="fine_points odd"):
+        FixSearch(fine_points=4)

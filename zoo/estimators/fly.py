@@ -1,0 +1,358 @@
+r"""``zoo fly``: every model in the loop of the same simulated TRN flight, and dead reckoning.
+
+Each model flies its own closed loop over the same flight (:class:`~zoo.estimators.Flight`):
+per frame the particle filter predicts with the odometry, the matcher's search windows are
+placed where the filter predicts the landmarks, and the matches update the filter through the
+model's landmark likelihood; the per-frame fix searches the same matches. Two models whose
+predictions coincide see the same matches (the camera's randomness is the frame's, not the
+model's), so their differences come from their densities and where those led the windows.
+
+Reported per model: fix and filter errors as CEP50, 90th / 95th percentile and RMSE, the
+fraction of frames beyond three times the best model's median, lost track, the filter's NEES
+and 95%-ellipse coverage, and the time per frame of the likelihood and of the whole filter
+update on one core.
+"""
+
+__all__ = ["FilterSettings", "FlightRun", "flight_table", "fly", "fly_model", "summarise"]
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+import zoo
+from zoo.errors import InputError
+from zoo.estimators.fix import FixSearch, frame_fix
+from zoo.estimators.flight import Flight
+from zoo.estimators.flight_recipe import load_flight_recipe
+from zoo.estimators.likelihood import LandmarkLikelihood
+from zoo.estimators.navigation import consistency, error_summary, lost_episodes, radial_errors
+from zoo.estimators.particle_filter import ParticleFilter
+from zoo.files import write_json
+from zoo.machine import describe_machine
+from zoo.runtime import DensityModel
+
+FLIGHT_FORMAT = "aleatoric-zoo/flight/1"
+
+
+@dataclass(frozen=True)
+class FilterSettings:
+    r"""The particle filter every model flies with.
+
+    Arguments:
+        particles: The number of particles :math:`N`.
+        resample_threshold: Resample when the effective sample size falls below this
+            fraction of :math:`N`.
+        roughening: Gordon's roughening constant: after a resample, jitter of standard
+            deviation ``roughening`` times the particles' spread times :math:`N^{-1/2}`.
+        stages: Likelihood tempering stages per update (1: the plain Bayes update).
+        proposal_fraction: The fraction of particles drawn about the frame's fix rather than
+            from the prior (:meth:`~zoo.estimators.ParticleFilter.propose`); 0 for a plain
+            bootstrap filter.
+        proposal_std: The standard deviation per axis of those draws, in pixels.
+        seed: Seed of the filter's own randomness (initial particles, process noise,
+            resampling).
+    """
+
+    particles: int = 1000
+    resample_threshold: float = 0.5
+    roughening: float = 0.2
+    stages: int = 1
+    proposal_fraction: float = 0.1
+    proposal_std: float = 0.25
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.particles < 10:
+            raise InputError(
+                f"a particle filter needs at least 10 particles, got {self.particles}"
+            )
+        if not 0 <= self.proposal_fraction < 1 or not self.proposal_std > 0:
+            raise InputError("the proposal fraction must be in [0, 1) and its std positive")
+
+
+@dataclass
+class FlightRun:
+    r"""One estimator's flight: per-frame estimates, errors and times."""
+
+    filter_estimate: np.ndarray
+    filter_covariance: np.ndarray
+    fix: np.ndarray
+    landmarks: np.ndarray
+    outliers: np.ndarray
+    likelihood_ms: np.ndarray
+    update_ms: np.ndarray
+    fix_ms: np.ndarray
+    resampled: np.ndarray
+
+
+class _TimedLikelihood:
+    r"""A frame's likelihood as the filter calls it, with the seconds spent in it."""
+
+    def __init__(self, likelihood: LandmarkLikelihood, inputs: tuple[np.ndarray, ...]) -> None:
+        self.likelihood, self.inputs, self.seconds = likelihood, inputs, 0.0
+
+    def __call__(self, particles: np.ndarray) -> np.ndarray:
+        started = time.perf_counter()
+        values = self.likelihood(*self.inputs, particles)
+        self.seconds += time.perf_counter() - started
+        return values
+
+
+def _process_covariance(flight: Flight) -> np.ndarray:
+    r"""The filter's process noise per frame: the odometry's white noise and the spread of its
+    bias, which the filter does not estimate and so must absorb as noise."""
+    odometry = flight.recipe.odometry
+    variance = odometry.noise**2 + odometry.bias**2 + odometry.bias_walk**2
+    return np.eye(2) * variance
+
+
+def fly_model(
+    flight: Flight,
+    model: DensityModel,
+    settings: FilterSettings,
+    search: FixSearch,
+    advance: Callable[[], None] | None = None,
+) -> FlightRun:
+    r"""Flies one model's closed loop over a flight.
+
+    Arguments:
+        flight: The flight.
+        model: The exported density of the landmark matches.
+        settings: The particle filter's settings.
+        search: The per-frame fix's search.
+        advance: Called after each frame (a progress bar).
+    """
+    likelihood = LandmarkLikelihood(model)
+    rng = np.random.default_rng(settings.seed)
+    start_covariance = np.eye(2) * flight.start_std**2
+    pf = ParticleFilter.from_gaussian(
+        flight.start,
+        start_covariance,
+        settings.particles,
+        rng,
+        resample_threshold=settings.resample_threshold,
+        roughening=settings.roughening,
+        max_stages=settings.stages,
+    )
+    process = _process_covariance(flight)
+    proposal = np.eye(2) * settings.proposal_std**2
+    frames = len(flight.truth)
+    run = FlightRun(
+        filter_estimate=np.zeros((frames, 2)),
+        filter_covariance=np.zeros((frames, 2, 2)),
+        fix=np.zeros((frames, 2)),
+        landmarks=np.zeros(frames, dtype=np.int64),
+        outliers=np.zeros(frames, dtype=np.int64),
+        likelihood_ms=np.zeros(frames),
+        update_ms=np.zeros(frames),
+        fix_ms=np.zeros(frames),
+        resampled=np.zeros(frames, dtype=bool),
+    )
+    for frame in range(frames):
+        started = time.perf_counter()
+        if frame > 0:
+            pf.predict(flight.odometry[frame - 1], process)
+        predicted = pf.mean
+        predicting = time.perf_counter() - started
+        # Simulating the camera's view is the world's time, not the estimator's.
+        observation = flight.observe(frame, predicted)
+        inputs = (observation.conditions, observation.landmarks, observation.matches)
+        started = time.perf_counter()
+        fix = frame_fix(likelihood, *inputs, predicted, search)
+        fixed = time.perf_counter()
+        if settings.proposal_fraction > 0 and np.isfinite(fix.log_likelihood):
+            pf.propose(fix.position, proposal, settings.proposal_fraction)
+        frame_likelihood = _TimedLikelihood(likelihood, inputs)
+        report = pf.update(frame_likelihood)
+        finished = time.perf_counter()
+        run.fix_ms[frame] = (fixed - started) * 1e3
+        run.update_ms[frame] = (predicting + finished - fixed) * 1e3
+        run.likelihood_ms[frame] = frame_likelihood.seconds * 1e3
+        run.filter_estimate[frame] = pf.mean
+        run.filter_covariance[frame] = pf.covariance
+        run.fix[frame] = fix.position
+        run.landmarks[frame] = len(observation.landmarks)
+        run.outliers[frame] = int((observation.match_class != 0).sum())
+        run.resampled[frame] = report.resampled
+        if advance is not None:
+            advance()
+    return run
+
+
+def _times(values: np.ndarray) -> dict[str, float]:
+    return {"median": float(np.median(values)), "p90": float(np.percentile(values, 90))}
+
+
+def summarise(
+    flight: Flight, runs: dict[str, FlightRun], settings: FilterSettings, search: FixSearch
+) -> dict[str, Any]:
+    r"""The flight's results: per model the fix's and the filter's errors, lost track,
+    consistency and times, and dead reckoning's errors, with the per-frame series.
+
+    Lost track means a filter error beyond the search radius: the truth then lies outside
+    every search window, and no match can be right.
+    """
+    truth = flight.truth
+    dead_reckoning = radial_errors(flight.dead_reckoning, truth)
+    errors = {
+        name: (radial_errors(run.fix, truth), radial_errors(run.filter_estimate, truth))
+        for name, run in runs.items()
+    }
+    best_fix = min(float(np.median(fix)) for fix, _ in errors.values())
+    best_filter = min(float(np.median(filtered)) for _, filtered in errors.values())
+    radius = search.radius
+    models: dict[str, Any] = {}
+    for name, run in runs.items():
+        fix, filtered = errors[name]
+        models[name] = {
+            "fix": error_summary(fix, best_fix),
+            "filter": {
+                **error_summary(filtered, best_filter),
+                "lost_frames": int((filtered > radius).sum()),
+                "lost_episodes": lost_episodes(filtered, radius),
+                **consistency(run.filter_estimate, run.filter_covariance, truth),
+                "resampled_frames": int(run.resampled.sum()),
+            },
+            "time_ms": {
+                "likelihood": _times(run.likelihood_ms),
+                "update": _times(run.update_ms),
+                "fix": _times(run.fix_ms),
+                "frame": _times(run.update_ms + run.fix_ms),
+            },
+            "landmarks_per_frame": float(run.landmarks.mean()),
+            "non_inlier_fraction": float(run.outliers.sum() / max(run.landmarks.sum(), 1)),
+            "series": {
+                "fix_error": fix.round(4).tolist(),
+                "filter_error": filtered.round(4).tolist(),
+                "filter_estimate": run.filter_estimate.round(3).tolist(),
+            },
+        }
+    return {
+        "format": FLIGHT_FORMAT,
+        "flight": flight.recipe.name,
+        "frames": len(truth),
+        "map_shape": list(flight.map.reference.shape),
+        "lost_radius_px": radius,
+        "filter": asdict(settings),
+        "fix_search": asdict(search),
+        "aleatoric-zoo": zoo.__version__,
+        "machine": describe_machine(),
+        "dead_reckoning": {
+            **error_summary(dead_reckoning),
+            "series": dead_reckoning.round(4).tolist(),
+        },
+        "models": models,
+        "truth": truth.round(3).tolist(),
+        "dead_reckoning_track": flight.dead_reckoning.round(3).tolist(),
+    }
+
+
+def _load_models(folders: Sequence[Path], condition_shape: tuple[int, ...]) -> dict[str, Any]:
+    r"""The models by name (their model ids), each checked against the flight's surfaces."""
+    if not folders:
+        raise InputError("give at least one --model export folder")
+    models: dict[str, DensityModel] = {}
+    for folder in folders:
+        model = DensityModel.load(folder)
+        LandmarkLikelihood(model).check(condition_shape)
+        if model.model_id in models:
+            raise InputError(f"two --model folders hold {model.model_id}; give each once")
+        models[model.model_id] = model
+    return models
+
+
+def fly(
+    recipe: Path,
+    models: Sequence[Path],
+    out: Path | None = None,
+    settings: FilterSettings | None = None,
+    search: FixSearch | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    r"""Flies every model over a flight and writes ``flight.json`` and its figures.
+
+    Arguments:
+        recipe: A flight recipe (``flights/*.toml``).
+        models: Export folders of :math:`K = 2` densities of the flight's surfaces.
+        out: The folder for ``flight.json``, ``tracks.png``, ``errors.png`` and ``cdf.png``;
+            defaults to ``runs/fly.<flight name>``. Files there are replaced only once the
+            whole flight has flown.
+        settings: The particle filter's settings.
+        search: The per-frame fix's search; its radius defaults to the matcher's search range.
+        progress: Whether to show a progress bar.
+
+    Returns:
+        The results, as written to ``flight.json``.
+
+    Raises:
+        InputError: A bad recipe, a map image that cannot be used, an export folder that
+            cannot be loaded or fails its checksum, or a model whose ``K`` or condition shape
+            does not match the flight's surfaces.
+    """
+    from zoo.estimators.flight_plots import plot_flight
+
+    settings = FilterSettings() if settings is None else settings
+    flight_recipe = load_flight_recipe(Path(recipe))
+    matcher = flight_recipe.camera.matcher
+    loaded = _load_models(models, (matcher.condition_size,) * 2)
+    # Beyond half the search range no placement of the template is the landmark's.
+    search = FixSearch(radius=matcher.surface_size // 2) if search is None else search
+    out = Path("runs") / f"fly.{flight_recipe.name}" if out is None else Path(out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise InputError(f"cannot write {out}: {error.strerror}") from None
+
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
+
+    flight = Flight.from_recipe(flight_recipe)
+    runs = {}
+    columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn())
+    with Progress(*columns, disable=not progress, transient=True) as bar:
+        for name, model in loaded.items():
+            task = bar.add_task(f"{flight_recipe.name}: {name}", total=len(flight.truth))
+            runs[name] = fly_model(
+                flight, model, settings, search, lambda task=task: bar.advance(task)
+            )
+    results = {**summarise(flight, runs, settings, search), "out": str(out)}
+    plot_flight(flight, results, out)
+    write_json(out / "flight.json", results)
+    return results
+
+
+def flight_table(results: dict[str, Any]) -> Any:
+    r"""A :class:`rich.table.Table` of a flight's results, a row per model and dead reckoning."""
+    from rich.table import Table
+
+    table = Table(title=f"{results['flight']}: {results['frames']} frames, errors in px")
+    columns = (
+        "model", "fix CEP50", "fix p90", "filter CEP50", "filter p90", "RMSE",
+        "> 3× best", "lost", "95% cover", "NEES", "lik. ms", "update ms",
+    )  # fmt: skip
+    for column in columns:
+        table.add_column(column, justify="left" if column == "model" else "right")
+    for name, model in results["models"].items():
+        fix, filtered, times = model["fix"], model["filter"], model["time_ms"]
+        table.add_row(
+            name,
+            f"{fix['cep50']:.3f}",
+            f"{fix['p90']:.3f}",
+            f"{filtered['cep50']:.3f}",
+            f"{filtered['p90']:.3f}",
+            f"{filtered['rmse']:.3f}",
+            f"{filtered['beyond_3x_best']:.1%}",
+            str(filtered["lost_episodes"]),
+            f"{filtered['coverage_95']:.1%}",
+            f"{filtered['nees_mean']:.2f}",
+            f"{times['likelihood']['median']:.1f}",
+            f"{times['update']['median']:.1f}",
+        )
+    dead = results["dead_reckoning"]
+    blank = ("",) * 6
+    table.add_row("dead reckoning", "", "", f"{dead['cep50']:.2f}", f"{dead['p90']:.2f}",
+                  f"{dead['rmse']:.2f}", *blank)  # fmt: skip
+    return table

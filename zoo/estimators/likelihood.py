@@ -1,0 +1,133 @@
+r"""The likelihood of a frame's landmark matches under position hypotheses, from a learned density.
+
+A TRN frame matches :math:`L` landmarks of known map positions :math:`m_l`; landmark :math:`l`
+is found at image location :math:`z_l` with similarity surface :math:`x_l`. A nadir camera at
+map position :math:`h` sees :math:`m_l` at :math:`m_l - h` (camera coordinates, one map pixel
+per image pixel), so the residual of the match under hypothesis :math:`h` is
+
+.. math:: \epsilon_l(h) = (m_l - h) - z_l,
+
+predicted minus matched: the dataset's true minus matched at the true position. With the
+matches independent given their surfaces, the frame's log likelihood is
+
+.. math:: \log L(h) = \sum_{l=1}^L \log p(\epsilon_l(h) \mid x_l).
+
+Every landmark's residual shifts by the same :math:`-h`, so a frame is a sum of shifted log
+densities: a point-mass filter's grid (Bergman et al., 1997) or a particle filter's weights.
+
+References:
+    | Deep Modeling of Non-Gaussian Aleatoric Uncertainty (Acharya et al., 2025)
+    | Recursive Bayesian Estimation: Navigation and Tracking Applications (Bergman, 1999)
+"""
+
+__all__ = ["LandmarkLikelihood"]
+
+import numpy as np
+
+from zoo.errors import InputError
+from zoo.runtime import DensityModel
+
+K = 2
+r"""Image residuals are two-dimensional: row, then column."""
+
+
+class LandmarkLikelihood:
+    r"""Scores position hypotheses against a frame's landmark matches with an exported density.
+
+    One :meth:`~zoo.runtime.DensityModel.set_log_prob` call per frame scores every hypothesis
+    against every landmark, each surface encoded once. A flow is scored by its log density,
+    never by sampling.
+
+    Arguments:
+        model: An exported density of :math:`K = 2` pixel residuals, with a ``set_log_prob``
+            graph.
+
+    Raises:
+        InputError: The model's residuals are not two-dimensional, or it has no
+            ``set_log_prob`` graph (an export from before it existed).
+
+    Example:
+        >>> likelihood = LandmarkLikelihood(DensityModel.load("export/gmm.trn-synthetic"))
+        >>> likelihood(conditions, landmarks, matches, particles)  # doctest: +SKIP
+    """
+
+    def __init__(self, model: DensityModel) -> None:
+        if model.K != K:
+            raise InputError(
+                f"{model.model_id} models K = {model.K} residuals; landmark matches have K = 2"
+            )
+        if "set_log_prob" not in model.graphs:
+            raise InputError(
+                f"{model.folder} has no set_log_prob graph; export the run again with "
+                "zoo export --onnx"
+            )
+        self.model = model
+
+    def check(self, condition_shape: tuple[int, ...]) -> None:
+        r"""Checks that the model takes surfaces of ``condition_shape``.
+
+        Raises:
+            InputError: It takes conditions of another shape.
+        """
+        if tuple(condition_shape) != self.model.condition_shape:
+            want = "×".join(map(str, self.model.condition_shape))
+            got = "×".join(map(str, condition_shape))
+            raise InputError(
+                f"{self.model.model_id} takes {want} conditions, but the matches have {got} "
+                "surfaces"
+            )
+
+    @staticmethod
+    def residuals(
+        landmarks: np.ndarray, matches: np.ndarray, hypotheses: np.ndarray
+    ) -> np.ndarray:
+        r"""Residuals :math:`\epsilon_l(h) = (m_l - h) - z_l` :math:`(L, N, 2)`, float32.
+
+        Arguments:
+            landmarks: Map positions :math:`m_l` :math:`(L, 2)`.
+            matches: Matched image locations :math:`z_l` :math:`(L, 2)`, camera coordinates.
+            hypotheses: Camera positions :math:`h` :math:`(N, 2)` on the map.
+        """
+        anchor = np.asarray(landmarks, np.float64) - np.asarray(matches, np.float64)
+        return (anchor[:, None, :] - np.asarray(hypotheses, np.float64)[None]).astype(np.float32)
+
+    def per_landmark(
+        self,
+        conditions: np.ndarray,
+        landmarks: np.ndarray,
+        matches: np.ndarray,
+        hypotheses: np.ndarray,
+    ) -> np.ndarray:
+        r"""Each landmark's log likelihood :math:`\log p(\epsilon_l(h) \mid x_l)` :math:`(L, N)`.
+
+        Arguments:
+            conditions: The matches' surfaces :math:`(L, *C)`.
+            landmarks: Map positions :math:`(L, 2)`.
+            matches: Matched image locations :math:`(L, 2)`.
+            hypotheses: Camera positions :math:`(N, 2)`.
+        """
+        residuals = self.residuals(landmarks, matches, hypotheses)
+        return self.model.set_log_prob(conditions, residuals)
+
+    def __call__(
+        self,
+        conditions: np.ndarray,
+        landmarks: np.ndarray,
+        matches: np.ndarray,
+        hypotheses: np.ndarray,
+    ) -> np.ndarray:
+        r"""The frame's log likelihood :math:`\log L(h)` :math:`(N,)`, float64.
+
+        A landmark whose density is zero under every hypothesis (a bounded family's residual
+        beyond its bounds everywhere) says nothing about where the camera is, and is left out
+        rather than ruling out every hypothesis.
+
+        Arguments:
+            conditions: The matches' surfaces :math:`(L, *C)`.
+            landmarks: Map positions :math:`(L, 2)`.
+            matches: Matched image locations :math:`(L, 2)`.
+            hypotheses: Camera positions :math:`(N, 2)`.
+        """
+        terms = self.per_landmark(conditions, landmarks, matches, hypotheses)
+        informative = np.isfinite(terms).any(axis=1)
+        return terms[informative].sum(axis=0, dtype=np.float64)
