@@ -325,34 +325,26 @@ def fly(
 
 
 def flight_table(results: dict[str, Any]) -> Any:
-    r"""A :class:`rich.table.Table` of a flight's results, a row per model and dead reckoning."""
+    r"""A :class:`rich.table.Table` of a flight's results, a row per model and dead reckoning;
+    ``flight.json`` holds the rest (percentiles, RMSE, NEES, each time)."""
     from rich.table import Table
 
     table = Table(title=f"{results['flight']}: {results['frames']} frames, errors in px")
-    columns = (
-        "model", "fix CEP50", "fix p90", "filter CEP50", "filter p90", "RMSE",
-        "> 3× best", "lost", "95% cover", "NEES", "lik. ms", "update ms",
-    )  # fmt: skip
+    columns = ("model", "fix CEP50", "filter CEP50", "filter p90", "lost", "95% cover", "ms")
     for column in columns:
-        table.add_column(column, justify="left" if column == "model" else "right")
+        justify = "left" if column == "model" else "right"
+        table.add_column(column, justify=justify, no_wrap=column == "model")
     for name, model in results["models"].items():
-        fix, filtered, times = model["fix"], model["filter"], model["time_ms"]
+        fix, filtered = model["fix"], model["filter"]
         table.add_row(
             name,
             f"{fix['cep50']:.3f}",
-            f"{fix['p90']:.3f}",
             f"{filtered['cep50']:.3f}",
             f"{filtered['p90']:.3f}",
-            f"{filtered['rmse']:.3f}",
-            f"{filtered['beyond_3x_best']:.1%}",
             str(filtered["lost_episodes"]),
-            f"{filtered['coverage_95']:.1%}",
-            f"{filtered['nees_mean']:.2f}",
-            f"{times['likelihood']['median']:.1f}",
-            f"{times['update']['median']:.1f}",
+            f"{filtered['coverage_95']:.0%}",
+            f"{model['time_ms']['frame']['median']:.1f}",
         )
     dead = results["dead_reckoning"]
-    blank = ("",) * 6
-    table.add_row("dead reckoning", "", "", f"{dead['cep50']:.2f}", f"{dead['p90']:.2f}",
-                  f"{dead['rmse']:.2f}", *blank)  # fmt: skip
+    table.add_row("dead reckoning", "", f"{dead['cep50']:.2f}", f"{dead['p90']:.2f}", "", "", "")
     return table

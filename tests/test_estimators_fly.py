@@ -1,0 +1,127 @@
+"""zoo fly end to end with small exported TRN models: results, figures, determinism, bad input."""
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from export_cases import exports
+
+from zoo.cli import run
+from zoo.data import build_dataset
+from zoo.data.recipe import parse_recipe
+from zoo.estimators import FilterSettings, Flight, load_flight_recipe
+from zoo.estimators.fix import FixSearch
+from zoo.estimators.fly import fly_model
+from zoo.export import export_run
+from zoo.runtime import DensityModel
+from zoo.train import TrainConfig, train
+
+TINY = Path(__file__).resolve().parents[1] / "flights" / "tiny.toml"
+SURFACES = {
+    "name": "fly-surfaces",
+    "version": "1.0.0",
+    "source": "trn-surface",
+    "seed": 31,
+    "K": 2,
+    "shard_rows": 400,
+    "splits": {"train": 400, "val": 100, "test": 100},
+    "simulator": {},
+}
+
+
+@pytest.fixture(scope="module")
+def models(tmp_path_factory):
+    r"""A fixed Gaussian with background and a small gmm on TRN surfaces of the flights'
+    geometry, exported."""
+    root = tmp_path_factory.mktemp("fly")
+    data = build_dataset(parse_recipe(SURFACES), root=root / "data", progress=False).folder
+    config = TrainConfig(max_epochs=1, batch_size=100, learning_rate=3e-3, warmup_epochs=1)
+    cases = {
+        "fixed-gaussian": {"background": True},
+        "gmm": {"width": 16, "depth": 1, "components": 2, "background": True},
+    }
+    folders = {}
+    for family, options in cases.items():
+        run_folder = root / "runs" / family
+        train(data, family, out=run_folder, config=config, hyperparameters=options,
+              progress=False)  # fmt: skip
+        folders[family] = export_run(run_folder, root / "export" / family).folder
+    return folders
+
+
+def _fly(models, out, *extra):
+    arguments = ["fly", str(TINY), "--out", str(out), "--particles", "200"]
+    for folder in models.values():
+        arguments += ["--model", str(folder)]
+    return run([*arguments, *extra])
+
+
+def test_fly_writes_results_and_figures(models, tmp_path, capsys):
+    assert _fly(models, tmp_path / "out") == 0
+    assert "dead reckoning" in capsys.readouterr().out
+    results = json.loads((tmp_path / "out" / "flight.json").read_text())
+    recipe = load_flight_recipe(TINY)
+    assert results["frames"] == recipe.frames and len(results["models"]) == 2
+    for model in results["models"].values():
+        assert len(model["series"]["filter_error"]) == recipe.frames
+        assert model["filter"]["lost_episodes"] >= 0 and 0 <= model["filter"]["coverage_95"] <= 1
+        assert model["time_ms"]["likelihood"]["median"] > 0
+        assert model["landmarks_per_frame"] <= recipe.landmarks.per_frame
+    for figure in ("tracks.png", "errors.png", "cdf.png"):
+        assert (tmp_path / "out" / figure).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # The landmarks bring the filter far closer than dead reckoning with the fixed Gaussian,
+    # fitted in closed form (the gmm is trained for one epoch on 400 surfaces: it flies, no more).
+    fixed = results["models"]["fixed-gaussian.fly-surfaces"]
+    assert fixed["filter"]["cep50"] < results["dead_reckoning"]["cep50"] / 10
+    assert fixed["filter"]["lost_episodes"] == 0
+
+
+def test_a_seeded_flight_flies_bit_for_bit(models):
+    flight = Flight.from_recipe(load_flight_recipe(TINY))
+    model = DensityModel.load(models["gmm"])
+    settings, search = FilterSettings(particles=100, seed=3), FixSearch(radius=16.0)
+    first, second = (fly_model(flight, model, settings, search) for _ in range(2))
+    np.testing.assert_array_equal(first.filter_estimate, second.filter_estimate)
+    np.testing.assert_array_equal(first.fix, second.fix)
+    other = fly_model(flight, model, FilterSettings(particles=100, seed=4), search)
+    assert not np.array_equal(first.filter_estimate, other.filter_estimate)
+
+
+def _one_line_error(capsys):
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: ") and "\n" not in err, err
+    return err
+
+
+def test_bad_input_gets_one_line_exit_2_and_keeps_earlier_results(
+    models, tmp_path, tmp_path_factory, capsys
+):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "flight.json").write_text("earlier results")
+    bad_recipe = tmp_path / "bad.toml"
+    bad_recipe.write_text(TINY.read_text().replace("[camera]", "[camera]\nzoom = 2"))
+    assert run(["fly", str(bad_recipe), "--model", str(models["gmm"]), "--out", str(out)]) == 2
+    assert "zoom" in _one_line_error(capsys)
+
+    corrupt = tmp_path / "corrupt"
+    shutil.copytree(models["gmm"], corrupt)
+    with open(corrupt / "set_log_prob.onnx", "ab") as file:
+        file.write(b"\0")
+    assert _fly({"gmm": corrupt}, out) == 2
+    assert "does not match the sha256" in _one_line_error(capsys)
+
+    # Models of other data: 8 x 8 image conditions, and K = 1 residuals.
+    _, exported = exports(tmp_path_factory)
+    assert _fly({"image": exported["gmm-image"].folder}, out) == 2
+    assert "takes 8×8 conditions, but the matches have 41×41 surfaces" in _one_line_error(capsys)
+    assert _fly({"k1": exported["flow-k1"].folder}, out) == 2
+    assert "K = 1 residuals" in _one_line_error(capsys)
+
+    assert _fly({**models, "again": models["gmm"]}, out) == 2
+    assert "give each once" in _one_line_error(capsys)
+    assert run(["fly", str(TINY), "--out", str(out)]) == 2  # no --model: the parser's usage
+    assert (out / "flight.json").read_text() == "earlier results"
+    assert sorted(p.name for p in out.iterdir()) == ["flight.json"]
