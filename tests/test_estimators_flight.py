@@ -83,7 +83,7 @@ def test_path_odometry_and_landmarks(flight, recipe):
     # The footprint and the patches of every landmark in view stay inside the map.
     margin = (camera.footprint - config.window_size) / 2 + (config.patch_size - 1) / 2
     assert flight.truth.min() >= margin and flight.truth.max() <= 1023 - margin
-    assert flight.start.shape == (2,) and flight.start_std == 3.0
+    assert flight.start.shape == (2,) and flight.start_std == recipe.start.std == 1.5
     assert len(flight.landmarks) > 100 and flight.landmark_terrain.shape == (
         len(flight.landmarks),
     )
@@ -243,7 +243,7 @@ def test_unknown_keys_are_refused(tmp_path, section, key):
         ("per_frame = 10", "per_frame = 2.5", r"\[landmarks\] per_frame must be an integer"),
         ("keep = 0.5", "keep = 1.5", r"\[landmarks\] keep must lie in \(0, 1\], got 1.5"),
         ("noise = 0.5", "noise = -1", r"\[odometry\] noise must be non-negative"),
-        ("std = 3.0", "std = true", r"\[start\] std must be a number, got True"),
+        ("std = 1.5", "std = true", r"\[start\] std must be a number, got True"),
         ("size = 1024", "size = 400", r"\[map\] size 400 is smaller than the 468 px"),
         ("tile = 256", "terrain = {lava = 1.0}", r"\[map\] unknown terrain \['lava'\]"),
         ("window_size = 64", "window_size = 30", r"\[camera\] template_size \(32\) must be"),
@@ -265,7 +265,8 @@ def test_bad_values_are_refused(tmp_path, old, new, message):
 
 
 def test_a_section_must_be_a_table(tmp_path):
-    text = BASE.replace("[map]", "start = 3\n[map]").replace("[start]\nstd = 3.0", "")
+    # [start] is the recipe's last table: drop it, and give start as a number instead.
+    text = BASE[: BASE.index("[start]")].replace("[map]", "start = 3\n[map]")
     with pytest.raises(InputError, match=r"flight\.toml: \[start\] must be a table"):
         load_flight_recipe(_write(tmp_path, text))
 

@@ -1,0 +1,304 @@
+"""Every model in the loop of simulated TRN flights: fix and filter errors, lost track, timing.
+
+Flies each exported model (by default every family trained on trn-synthetic@1.0.0, with the
+fixed Gaussian + uniform background as current practice) over the benchmark flight with several
+seeds (each seed a different procedural map, path, odometry and camera), with
+`zoo.estimators.fly_model`: a particle filter of 1,000 particles and the per-frame fix over 30
+landmarks a frame. Pools the frames of all seeds per model and reports CEP50, p90, RMSE, the
+fraction of frames beyond 3x the best model's median, lost track (filter error beyond the search
+radius), 95%-ellipse coverage and NEES, and the time per frame on one core (onnxruntime and
+numpy on one thread; the likelihood call, the filter update, the fix and both together). It
+also flies the best learned model with a plain bootstrap filter (no proposal about the fix) and
+with progressive correction, to measure what the proposal buys, and times the flight simulator
+itself. Prints the tables and writes benchmarks/results/flight.json.
+
+    python benchmarks/flight.py [--seeds 7373 7374 7375] [--frames 200] [--models DIR ...]
+"""
+
+import os
+
+# One core: onnxruntime is asked for one thread by the runtime, numpy's BLAS here.
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import argparse  # noqa: E402
+import dataclasses  # noqa: E402
+import json  # noqa: E402
+import time  # noqa: E402
+from importlib.metadata import version  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+from rich.console import Console  # noqa: E402
+from rich.table import Table  # noqa: E402
+
+from zoo.estimators import FilterSettings, Flight, load_flight_recipe  # noqa: E402
+from zoo.estimators.fix import FixSearch  # noqa: E402
+from zoo.estimators.fly import fly_model, summarise  # noqa: E402
+from zoo.estimators.navigation import error_summary  # noqa: E402
+from zoo.machine import describe_machine  # noqa: E402
+from zoo.runtime import DensityModel  # noqa: E402
+
+BASELINE = "fixed-gaussian.trn-synthetic"
+FAMILIES = ("fixed-gaussian", "gaussian", "gmm", "discretized", "flow")
+TARGETS = {
+    "fix_cep50_reduction": 0.50,
+    "filter_cep50_reduction": 0.30,
+    "coverage_95": (0.85, 0.99),
+    "frame_ms": 20.0,
+    "flow_frame_ms": 100.0,
+    "simulator_frames_per_cpu_s": 20.0,
+}
+
+
+def pooled(per_seed: list[dict], name: str, best_fix: float, best_filter: float) -> dict:
+    """One model's statistics over the frames of every seed."""
+    models = [seed["models"][name] for seed in per_seed]
+    fix = np.concatenate([m["series"]["fix_error"] for m in models])
+    filtered = np.concatenate([m["series"]["filter_error"] for m in models])
+    frames = [m["filter"]["frames"] for m in models]
+
+    def frame_weighted(key):
+        return float(np.average([m["filter"][key] for m in models], weights=frames))
+
+    times = {
+        part: {
+            "median": float(np.median([m["time_ms"][part]["median"] for m in models])),
+            "p90": float(np.max([m["time_ms"][part]["p90"] for m in models])),
+        }
+        for part in ("likelihood", "update", "fix", "frame")
+    }
+    return {
+        "fix": error_summary(fix, best_fix),
+        "filter": {
+            **error_summary(filtered, best_filter),
+            "lost_frames": sum(m["filter"]["lost_frames"] for m in models),
+            "lost_episodes": sum(m["filter"]["lost_episodes"] for m in models),
+            "coverage_95": frame_weighted("coverage_95"),
+            "nees_mean": frame_weighted("nees_mean"),
+        },
+        "time_ms": times,
+        "non_inlier_fraction": float(np.mean([m["non_inlier_fraction"] for m in models])),
+    }
+
+
+def fly_seeds(recipe, seeds, models, settings, console) -> list[dict]:
+    """Every model over the flight of each seed; the per-seed results of `summarise`."""
+    results = []
+    for seed in seeds:
+        flight = Flight.from_recipe(dataclasses.replace(recipe, seed=seed))
+        search = FixSearch(radius=flight.config.surface_size // 2)
+        runs = {}
+        for name, model in models.items():
+            started = time.perf_counter()
+            runs[name] = fly_model(flight, model, settings, search)
+            console.print(f"seed {seed}: {name} in {time.perf_counter() - started:.1f} s")
+        results.append(summarise(flight, runs, settings, search))
+    return results
+
+
+def simulator_speed(recipe, frames: int) -> dict:
+    """Frames per CPU second of `Flight.observe` at the recipe's landmarks per frame."""
+    flight = Flight.from_recipe(recipe)
+    rng = np.random.default_rng(0)
+    frames = min(frames, len(flight.truth))
+    landmarks = 0
+    started = time.process_time()
+    for frame in range(frames):
+        predicted = flight.truth[frame] + rng.normal(0, 0.5, 2)
+        landmarks += len(flight.observe(frame, predicted).landmarks)
+    seconds = time.process_time() - started
+    return {
+        "frames": frames,
+        "landmarks_per_frame": landmarks / frames,
+        "cpu_seconds": seconds,
+        "frames_per_cpu_s": frames / seconds,
+    }
+
+
+def table(title: str, rows: dict) -> Table:
+    out = Table(title=title)
+    columns = (
+        "model", "fix CEP50", "fix p90", "filter CEP50", "filter p90", "RMSE", ">3x best",
+        "lost", "95% cover", "NEES", "lik. ms", "update ms", "frame ms",
+    )  # fmt: skip
+    for column in columns:
+        out.add_column(column, justify="left" if column == "model" else "right")
+    for name, row in rows.items():
+        fix, filtered, times = row["fix"], row["filter"], row["time_ms"]
+        out.add_row(
+            name,
+            f"{fix['cep50']:.4f}",
+            f"{fix['p90']:.4f}",
+            f"{filtered['cep50']:.4f}",
+            f"{filtered['p90']:.4f}",
+            f"{filtered['rmse']:.3f}",
+            f"{filtered['beyond_3x_best']:.1%}",
+            str(filtered["lost_episodes"]),
+            f"{filtered['coverage_95']:.1%}",
+            f"{filtered['nees_mean']:.2f}",
+            f"{times['likelihood']['median']:.1f}",
+            f"{times['update']['median']:.1f}",
+            f"{times['frame']['median']:.1f}",
+        )
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--recipe", type=Path, default=Path("flights/benchmark.toml"))
+    parser.add_argument("--seeds", type=int, nargs="+", default=[7373, 7374, 7375])
+    parser.add_argument("--frames", type=int, default=None, help="override the recipe's")
+    parser.add_argument(
+        "--models",
+        type=Path,
+        nargs="+",
+        default=[Path("export") / f"{family}.trn-synthetic" for family in FAMILIES],
+    )
+    parser.add_argument("--particles", type=int, default=1000)
+    parser.add_argument("--json", type=Path, default=Path("benchmarks/results/flight.json"))
+    args = parser.parse_args()
+    console = Console(width=180)
+
+    recipe = load_flight_recipe(args.recipe)
+    if args.frames is not None:
+        recipe = dataclasses.replace(recipe, frames=args.frames)
+    models = {}
+    for folder in args.models:
+        model = DensityModel.load(folder)
+        models[model.model_id] = model
+    settings = FilterSettings(particles=args.particles)
+
+    per_seed = fly_seeds(recipe, args.seeds, models, settings, console)
+    fixes = {name: np.concatenate([s["models"][name]["series"]["fix_error"] for s in per_seed])
+             for name in models}  # fmt: skip
+    filters = {
+        name: np.concatenate([s["models"][name]["series"]["filter_error"] for s in per_seed])
+        for name in models
+    }
+    best_fix = min(float(np.median(e)) for e in fixes.values())
+    best_filter = min(float(np.median(e)) for e in filters.values())
+    rows = {name: pooled(per_seed, name, best_fix, best_filter) for name in models}
+
+    learned = [name for name in rows if name != BASELINE]
+    best = min(learned, key=lambda name: rows[name]["fix"]["cep50"])
+    baseline = rows[BASELINE]
+    reductions = {
+        name: {
+            "fix_cep50": 1 - rows[name]["fix"]["cep50"] / baseline["fix"]["cep50"],
+            "filter_cep50": 1 - rows[name]["filter"]["cep50"] / baseline["filter"]["cep50"],
+        }
+        for name in learned
+    }
+
+    # What the proposal about the fix buys: the best model with a plain bootstrap filter and
+    # with progressive correction (tempering) in its place.
+    variants = {
+        "proposal about the fix (default)": settings,
+        "plain bootstrap, roughening only": dataclasses.replace(settings, proposal_fraction=0.0),
+        "progressive correction, 4 stages": dataclasses.replace(
+            settings, proposal_fraction=0.0, stages=4
+        ),
+    }
+    ablation = {}
+    for label, variant in variants.items():
+        if variant == settings:
+            ablation[label] = rows[best]
+            continue
+        runs = fly_seeds(recipe, args.seeds, {best: models[best]}, variant, console)
+        errors = np.concatenate([s["models"][best]["series"]["filter_error"] for s in runs])
+        ablation[label] = pooled(runs, best, best_fix, float(np.median(errors)))
+
+    simulator = simulator_speed(recipe, 100)
+    flow = [name for name in rows if name.startswith("flow.")]
+    fast = [name for name in rows if name.split(".")[0] in ("gaussian", "gmm", "discretized")]
+    coverage = [rows[name]["filter"]["coverage_95"] for name in learned]
+    low, high = TARGETS["coverage_95"]
+    targets = [
+        {
+            "target": f"fix CEP50 reduction of the best learned model ({best}) vs {BASELINE}",
+            "value": reductions[best]["fix_cep50"],
+            "limit": TARGETS["fix_cep50_reduction"],
+            "met": reductions[best]["fix_cep50"] >= TARGETS["fix_cep50_reduction"],
+        },
+        {
+            "target": f"filter CEP50 reduction of {best} vs {BASELINE}",
+            "value": reductions[best]["filter_cep50"],
+            "limit": TARGETS["filter_cep50_reduction"],
+            "met": reductions[best]["filter_cep50"] >= TARGETS["filter_cep50_reduction"],
+        },
+        {
+            "target": "lost-track episodes with the learned densities, all flights",
+            "value": sum(rows[name]["filter"]["lost_episodes"] for name in learned),
+            "limit": 0,
+            "met": all(rows[name]["filter"]["lost_episodes"] == 0 for name in learned),
+        },
+        {
+            "target": "95% ellipse coverage of the learned densities' filters",
+            "value": [min(coverage), max(coverage)],
+            "limit": list(TARGETS["coverage_95"]),
+            "met": all(
+                TARGETS["coverage_95"][0] <= c <= TARGETS["coverage_95"][1] for c in coverage
+            ),
+        },
+        {
+            "target": "frame time (filter update + fix), gaussian / gmm / discretized, ms",
+            "value": {name: rows[name]["time_ms"]["frame"]["median"] for name in fast},
+            "limit": TARGETS["frame_ms"],
+            "met": all(rows[n]["time_ms"]["frame"]["median"] <= TARGETS["frame_ms"] for n in fast),
+        },
+        {
+            "target": "frame time (filter update + fix), flow, ms",
+            "value": {name: rows[name]["time_ms"]["frame"]["median"] for name in flow},
+            "limit": TARGETS["flow_frame_ms"],
+            "met": all(
+                rows[n]["time_ms"]["frame"]["median"] <= TARGETS["flow_frame_ms"] for n in flow
+            ),
+        },
+        {
+            "target": "flight simulator frames per CPU second at 30 landmarks",
+            "value": simulator["frames_per_cpu_s"],
+            "limit": TARGETS["simulator_frames_per_cpu_s"],
+            "met": simulator["frames_per_cpu_s"] >= TARGETS["simulator_frames_per_cpu_s"],
+        },
+    ]
+
+    console.print(table(f"{recipe.name}: seeds {args.seeds}, {recipe.frames} frames each", rows))
+    console.print(table(f"{best}: the filter's variants", ablation))
+    for target in targets:
+        console.print(
+            f"{'met ' if target['met'] else 'MISS'} {target['target']}: {target['value']}"
+        )
+    results = {
+        "recipe": str(args.recipe),
+        "seeds": args.seeds,
+        "frames_per_seed": recipe.frames,
+        "landmarks_per_frame": recipe.landmarks.per_frame,
+        "filter": dataclasses.asdict(settings),
+        "machine": {
+            **describe_machine(),
+            "numpy": np.__version__,
+            "onnxruntime": version("onnxruntime"),
+            "load_average": list(os.getloadavg()),
+        },
+        "models": rows,
+        "reductions_vs_baseline": reductions,
+        "best_learned": best,
+        "filter_variants": ablation,
+        "simulator": simulator,
+        "targets": targets,
+        "per_seed": [
+            {
+                name: {k: v for k, v in m.items() if k != "series"}
+                for name, m in s["models"].items()
+            }
+            for s in per_seed
+        ],
+    }
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    args.json.write_text(json.dumps(results, indent=2) + "\n")
+    console.print(f"wrote {args.json}")
+
+
+if __name__ == "__main__":
+    main()
