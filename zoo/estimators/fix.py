@@ -38,8 +38,8 @@ class FixSearch:
     """
 
     radius: float = 16.0
-    step: float = 1.0
-    refinements: int = 2
+    step: float = 2.0
+    refinements: int = 3
     fine_points: int = 17
 
     def __post_init__(self) -> None:

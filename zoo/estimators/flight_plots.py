@@ -10,8 +10,8 @@ import numpy as np
 
 from zoo.files import partial_path
 
-# Pixels of the map per pixel of the figure's background: a 4096² map drawn at 1024².
-_MAP_STRIDE = 4
+# The figure's background needs no more than about this many map pixels a side.
+_MAP_PIXELS = 1024
 
 
 def _save(figure: Any, path: Path) -> None:
@@ -29,8 +29,9 @@ def _tracks(flight: Any, results: dict[str, Any], path: Path) -> None:
 
     figure = Figure(figsize=(8, 8), layout="constrained")
     axes = figure.add_subplot()
-    image = flight.map.reference[::_MAP_STRIDE, ::_MAP_STRIDE]
     height, width = flight.map.reference.shape
+    stride = max(1, max(height, width) // _MAP_PIXELS)
+    image = flight.map.reference[::stride, ::stride]
     axes.imshow(image, cmap="gray", extent=(0, width, height, 0), vmin=0, vmax=1)
     truth = np.asarray(results["truth"])
     dead = np.asarray(results["dead_reckoning_track"])
