@@ -10,9 +10,12 @@ radius), 95%-ellipse coverage and NEES, and the time per frame on one core (onnx
 numpy on one thread; the likelihood call, the filter update, the fix and both together). It
 also flies the best learned model with a plain bootstrap filter (no proposal about the fix) and
 with progressive correction, to measure what the proposal buys, and times the flight simulator
-itself. Prints the tables and writes benchmarks/results/flight.json.
+itself. Prints the tables and writes benchmarks/results/flight.json, and the first seed's
+tracks, errors and their CDFs in benchmarks/results/flight/. The filter's proposal settings
+(`FilterSettings`) were chosen on the first 40 frames of seed 7373, which the default seeds
+leave out.
 
-    python benchmarks/flight.py [--seeds 7373 7374 7375] [--frames 200] [--models DIR ...]
+    python benchmarks/flight.py [--seeds 7374 7375 7376] [--frames 200] [--models DIR ...]
 """
 
 import os
@@ -34,6 +37,7 @@ from rich.table import Table  # noqa: E402
 
 from zoo.estimators import FilterSettings, Flight, load_flight_recipe  # noqa: E402
 from zoo.estimators.fix import FixSearch  # noqa: E402
+from zoo.estimators.flight_plots import plot_flight  # noqa: E402
 from zoo.estimators.fly import fly_model, summarise  # noqa: E402
 from zoo.estimators.navigation import error_summary  # noqa: E402
 from zoo.machine import describe_machine  # noqa: E402
@@ -82,8 +86,9 @@ def pooled(per_seed: list[dict], name: str, best_fix: float, best_filter: float)
     }
 
 
-def fly_seeds(recipe, seeds, models, settings, console) -> list[dict]:
-    """Every model over the flight of each seed; the per-seed results of `summarise`."""
+def fly_seeds(recipe, seeds, models, settings, console, figures=None) -> list[dict]:
+    """Every model over the flight of each seed; the per-seed results of `summarise`, and the
+    first seed's figures in `figures` if given."""
     results = []
     for seed in seeds:
         flight = Flight.from_recipe(dataclasses.replace(recipe, seed=seed))
@@ -94,6 +99,9 @@ def fly_seeds(recipe, seeds, models, settings, console) -> list[dict]:
             runs[name] = fly_model(flight, model, settings, search)
             console.print(f"seed {seed}: {name} in {time.perf_counter() - started:.1f} s")
         results.append(summarise(flight, runs, settings, search))
+        if figures is not None and seed == seeds[0]:
+            figures.mkdir(parents=True, exist_ok=True)
+            plot_flight(flight, results[-1], figures)
     return results
 
 
@@ -147,7 +155,7 @@ def table(title: str, rows: dict) -> Table:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--recipe", type=Path, default=Path("flights/benchmark.toml"))
-    parser.add_argument("--seeds", type=int, nargs="+", default=[7373, 7374, 7375])
+    parser.add_argument("--seeds", type=int, nargs="+", default=[7374, 7375, 7376])
     parser.add_argument("--frames", type=int, default=None, help="override the recipe's")
     parser.add_argument(
         "--models",
@@ -169,7 +177,8 @@ def main() -> None:
         models[model.model_id] = model
     settings = FilterSettings(particles=args.particles)
 
-    per_seed = fly_seeds(recipe, args.seeds, models, settings, console)
+    figures = args.json.with_suffix("")
+    per_seed = fly_seeds(recipe, args.seeds, models, settings, console, figures)
     fixes = {name: np.concatenate([s["models"][name]["series"]["fix_error"] for s in per_seed])
              for name in models}  # fmt: skip
     filters = {

@@ -49,12 +49,13 @@ CASES = {
     "flow-k1": ("k1", "flow", {**SMALL, "transforms": 2, "bins": 8}),
     "gmm-image": ("image", "gmm", {**SMALL, "components": 2}),
 }
+COMMON = {"log_prob", "grid_log_prob", "set_log_prob", "encode", "encoded_set_log_prob", "sample"}
 GRAPHS = {
-    "fixed-gaussian": {"log_prob", "grid_log_prob", "set_log_prob", "sample", "params"},
-    "gaussian": {"log_prob", "grid_log_prob", "set_log_prob", "sample", "params"},
-    "gmm": {"log_prob", "grid_log_prob", "set_log_prob", "sample", "params"},
-    "discretized": {"log_prob", "grid_log_prob", "set_log_prob", "sample", "bin_probs"},
-    "flow": {"log_prob", "grid_log_prob", "set_log_prob", "sample"},
+    "fixed-gaussian": COMMON | {"params"},
+    "gaussian": COMMON | {"params"},
+    "gmm": COMMON | {"params"},
+    "discretized": COMMON | {"bin_probs"},
+    "flow": COMMON,
 }
 FAST = TrainConfig(max_epochs=2, batch_size=200, learning_rate=3e-3, warmup_epochs=1)
 

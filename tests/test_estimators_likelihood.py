@@ -35,7 +35,7 @@ def _frame(built, case, landmarks=6, hypotheses=9, seed=0):
 def test_likelihood_is_the_sum_of_row_wise_log_prob(built, case):
     model, conditions, positions, matches, particles = _frame(built, case)
     likelihood = LandmarkLikelihood(model)
-    got = likelihood(conditions, positions, matches, particles)
+    got = likelihood.frame(conditions, positions, matches)(particles)
     want = np.zeros(len(particles))
     for condition, position, match in zip(conditions, positions, matches, strict=True):
         eps = (position - particles - match).astype(np.float32)
@@ -50,12 +50,13 @@ def test_likelihood_is_the_sum_of_row_wise_log_prob(built, case):
 def test_a_landmark_impossible_everywhere_is_left_out(built):
     model, conditions, positions, matches, particles = _frame(built, "discretized")
     likelihood = LandmarkLikelihood(model)
-    kept = likelihood(conditions[1:], positions[1:], matches[1:], particles)
+    kept = likelihood.frame(conditions[1:], positions[1:], matches[1:])(particles)
     # Landmark 0 now matched 50 px away: beyond the bounds [-4, 4] under every hypothesis.
     matches = matches.copy()
     matches[0] += 50.0
-    assert np.isneginf(likelihood.per_landmark(conditions, positions, matches, particles)[0]).all()
-    np.testing.assert_allclose(likelihood(conditions, positions, matches, particles), kept)
+    frame = likelihood.frame(conditions, positions, matches)
+    assert np.isneginf(frame.per_landmark(particles)[0]).all()
+    np.testing.assert_allclose(frame(particles), kept)
 
 
 def test_models_that_do_not_fit_are_refused(built):
@@ -72,14 +73,18 @@ class _Analytic:
     r"""A density of known form for the fix: each landmark a Gaussian of its own scale in the
     centre and a broad Gaussian tail, weights (1 - tail, tail)."""
 
-    K, graphs, model_id, folder = 2, ("set_log_prob",), "analytic", "analytic"
+    K, model_id, folder = 2, "analytic", "analytic"
+    graphs = ("encode", "encoded_set_log_prob")
     condition_shape = (1,)
 
     def __init__(self, tail):
         self.tail = tail
 
-    def set_log_prob(self, x, eps):
-        sigma = x[:, 0, None].astype(np.float64)
+    def encode(self, x):
+        return x  # the scale of each landmark's density
+
+    def encoded_set_log_prob(self, features, eps):
+        sigma = features[:, 0, None].astype(np.float64)
         squared = (eps.astype(np.float64) ** 2).sum(-1)
         core = -0.5 * squared / sigma**2 - np.log(2 * np.pi * sigma**2)
         if not self.tail:
@@ -97,7 +102,7 @@ def test_fix_finds_the_weighted_mean_of_gaussian_landmarks():
     matches = positions - truth - residuals
     likelihood = LandmarkLikelihood(_Analytic(tail=0.0))
     predicted = truth + [6.2, -9.4]
-    fix = frame_fix(likelihood, sigma[:, None], positions, matches, predicted)
+    fix = frame_fix(likelihood.frame(sigma[:, None], positions, matches), predicted)
     # The maximiser of a sum of isotropic Gaussians: the precision-weighted mean.
     own = positions - matches
     weights = 1 / sigma**2
@@ -114,11 +119,13 @@ def test_fix_ignores_outliers_that_a_heavy_tail_explains():
     residuals[:9] = rng.uniform(-15, 15, (9, 2))  # 30% false matches
     matches = positions - truth - residuals
     sigma = np.full((L, 1), 0.1)
-    fix = frame_fix(LandmarkLikelihood(_Analytic(tail=0.3)), sigma, positions, matches, truth)
+    frame = LandmarkLikelihood(_Analytic(tail=0.3)).frame(sigma, positions, matches)
+    fix = frame_fix(frame, truth)
     inliers = (positions - matches)[9:].mean(0)
     assert np.linalg.norm(fix.position - inliers) < 0.02
     # Without the tail the outliers drag the fix far from the inliers.
-    plain = frame_fix(LandmarkLikelihood(_Analytic(tail=0.0)), sigma, positions, matches, truth)
+    frame = LandmarkLikelihood(_Analytic(tail=0.0)).frame(sigma, positions, matches)
+    plain = frame_fix(frame, truth)
     assert np.linalg.norm(plain.position - inliers) > 0.5
 
 

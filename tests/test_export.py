@@ -74,7 +74,7 @@ def test_parity_was_measured_and_holds(exported, case):
 
 def test_bounded_family_gives_the_same_minus_inf_rows(exported):
     graphs = exported["discretized"].manifest["graphs"]
-    for name in ("log_prob", "grid_log_prob", "set_log_prob"):
+    for name in ("log_prob", "grid_log_prob", "set_log_prob", "encoded_set_log_prob"):
         probes = graphs[name]["parity"]["probes"]
         assert probes["out-of-bounds-1000"]["nonfinite"] > 100
         assert probes["random-1000"]["nonfinite"] < probes["out-of-bounds-1000"]["nonfinite"]

@@ -7,15 +7,22 @@ from zoo.models import FAMILIES, family_class
 from zoo.models.base import DataSpec
 
 
-@pytest.mark.parametrize("family", list(FAMILIES))
-@pytest.mark.parametrize("K", [1, 2])
-def test_grid_log_prob_agrees_with_log_prob(family, K):
-    torch.manual_seed(0)
+def _perturbed(family, K, seed):
+    r"""A float64 model of a family on 3-vector conditions, its weights moved off their
+    initialisation so that every output depends on them."""
+    torch.manual_seed(seed)
     spec = DataSpec(K=K, condition_shape=(3,), lower=(-2.0,) * K, upper=(2.5,) * K)
     model = family_class(family)(spec).double().eval()
     with torch.no_grad():
         for parameter in model.parameters():
             parameter.add_(0.3 * torch.randn_like(parameter))
+    return model
+
+
+@pytest.mark.parametrize("family", list(FAMILIES))
+@pytest.mark.parametrize("K", [1, 2])
+def test_grid_log_prob_agrees_with_log_prob(family, K):
+    model = _perturbed(family, K, seed=0)
     x = torch.randn(5, 3, dtype=torch.float64)
     eps = 3 * torch.rand(7, K, dtype=torch.float64) - 1.5
     eps[0] = 3.0  # outside the bounds: -inf for the discretized family
@@ -28,12 +35,7 @@ def test_grid_log_prob_agrees_with_log_prob(family, K):
 @pytest.mark.parametrize("family", list(FAMILIES))
 @pytest.mark.parametrize("K", [1, 2])
 def test_set_log_prob_agrees_with_log_prob(family, K):
-    torch.manual_seed(1)
-    spec = DataSpec(K=K, condition_shape=(3,), lower=(-2.0,) * K, upper=(2.5,) * K)
-    model = family_class(family)(spec).double().eval()
-    with torch.no_grad():
-        for parameter in model.parameters():
-            parameter.add_(0.3 * torch.randn_like(parameter))
+    model = _perturbed(family, K, seed=1)
     x = torch.randn(5, 3, dtype=torch.float64)
     # Each condition its own residuals, unlike grid_log_prob's shared ones.
     eps = 3 * torch.rand(5, 7, K, dtype=torch.float64) - 1.5
@@ -42,3 +44,14 @@ def test_set_log_prob_agrees_with_log_prob(family, K):
     rows = model.log_prob(x.repeat_interleave(7, 0), eps.reshape(35, K)).reshape(5, 7)
     assert sets.shape == (5, 7)
     torch.testing.assert_close(sets, rows, rtol=1e-10, atol=1e-10)
+
+
+@pytest.mark.parametrize("family", list(FAMILIES))
+def test_encoded_set_log_prob_is_set_log_prob_of_the_encoding(family):
+    model = _perturbed(family, 2, seed=2)
+    x = torch.randn(4, 3, dtype=torch.float64)
+    eps = 3 * torch.rand(4, 6, 2, dtype=torch.float64) - 1.5
+    h = model.encode(x)
+    assert h.shape == (4, model.features)
+    rows = model.log_prob(x.repeat_interleave(6, 0), eps.reshape(24, 2)).reshape(4, 6)
+    torch.testing.assert_close(model.encoded_set_log_prob(h, eps), rows, rtol=1e-10, atol=1e-10)

@@ -58,7 +58,9 @@ def test_log_densities_equal_torch(built, case):
     _close(runtime.log_prob(x, eps), want)
     _close(runtime.grid_log_prob(x[:6], eps), grid)
     # Each of 8 conditions its own 5 residuals: the rows of log_prob, regrouped.
-    _close(runtime.set_log_prob(x[::5], eps.reshape(8, 5, -1)), _set_rows(network, x, eps))
+    sets = _set_rows(network, x, eps)
+    _close(runtime.set_log_prob(x[::5], eps.reshape(8, 5, -1)), sets)
+    _close(runtime.encoded_set_log_prob(runtime.encode(x[::5]), eps.reshape(8, 5, -1)), sets)
     # Lists and float64 are coerced to float32.
     _close(runtime.log_prob(x.astype(np.float64).tolist(), eps.astype(np.float64)), want)
     if CASES[case][1] == "discretized":
@@ -199,6 +201,14 @@ def test_bad_inputs_are_one_clear_error(built):
         (
             lambda: runtime.set_log_prob(x[:1], infinite[None, :3]),
             "residual holds NaN or infinite values",
+        ),
+        (
+            lambda: runtime.encoded_set_log_prob(x[:2, :1], eps[:4].reshape(2, 2, 2)),
+            r"features must have shape \(B, 16\), got \(2, 1\)",
+        ),
+        (
+            lambda: runtime.encoded_set_log_prob(runtime.encode(x[:2]), eps[:4]),
+            r"residual must have shape \(2, G, 2\)",
         ),
         (lambda: runtime.sample(x, 0), "n must be a positive integer"),
         (lambda: runtime.sample(x, 2.5), "n must be a positive integer"),

@@ -277,17 +277,37 @@ class DensityModel:
         :math:`(B, *C)`, residuals ``eps`` :math:`(B, G, K)`, each condition encoded once: a
         frame's landmark surfaces, each against every position hypothesis of a filter."""
         x = self._condition(x)
+        eps = self._residual_sets(eps, len(x))
+        return self._run("set_log_prob", {"condition": x, "residual": eps})[0]
+
+    def encode(self, x: Any) -> np.ndarray:
+        r"""The features :math:`(B, F)` of conditions :math:`(B, *C)` that
+        :meth:`encoded_set_log_prob` takes: encode a frame's surfaces once, score them often."""
+        return self._run("encode", {"condition": self._condition(x)})[0]
+
+    def encoded_set_log_prob(self, features: Any, eps: Any) -> np.ndarray:
+        r""":meth:`set_log_prob` from the features of :meth:`encode` :math:`(B, F)` and each
+        condition's own residuals :math:`(B, G, K)`; returns :math:`(B, G)`."""
+        graph = "encoded_set_log_prob"
+        if graph not in self.sessions:
+            self._run(graph, {})  # the error that names the graphs this export has
+        width = self.manifest["graphs"][graph]["inputs"][0]["shape"][1]
+        features = self._array(features, "features", (width,))
+        eps = self._residual_sets(eps, len(features))
+        return self._run(graph, {"features": features, "residual": eps})[0]
+
+    def _residual_sets(self, eps: Any, rows: int) -> np.ndarray:
+        r"""``eps`` as ``rows`` sets of :math:`G \geq 1` residuals, :math:`(rows, G, K)`."""
         try:
             shape = np.shape(eps)
         except ValueError:
             shape = ()
-        if len(shape) != 3 or shape[0] != len(x) or shape[2] != self.K or shape[1] == 0:
+        if len(shape) != 3 or shape[0] != rows or shape[2] != self.K or shape[1] == 0:
             raise InputError(
-                f"residual must have shape ({len(x)}, G, {self.K}), G ≥ 1 residuals for each "
-                f"of the {len(x)} conditions; got {shape}"
+                f"residual must have shape ({rows}, G, {self.K}), G ≥ 1 residuals for each "
+                f"of the {rows} conditions; got {shape}"
             )
-        eps = self._array(eps, "residual", shape[1:], rows=len(x))
-        return self._run("set_log_prob", {"condition": x, "residual": eps})[0]
+        return self._array(eps, "residual", shape[1:], rows=rows)
 
     def noise(
         self, batch: int, n: int, seed: int | np.random.Generator | None = None

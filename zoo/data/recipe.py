@@ -7,13 +7,12 @@ import hashlib
 import json
 import math
 import re
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from zoo.errors import InputError
-from zoo.files import sha256_file
+from zoo.files import read_toml, sha256_file
 from zoo.sim import DEFAULT_BOUNDS, IMAGE_RANGES, SGEDRanges
 from zoo.trn import TRNConfig
 
@@ -106,14 +105,7 @@ def load_recipe(path: str | Path) -> Recipe:
         InputError: The file is missing, does not parse, or holds an unknown or invalid field.
     """
     path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as error:
-        raise InputError(f"cannot read recipe {path}: {error.strerror}") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as error:
-        raise InputError(f"recipe {path} does not parse: {error}") from None
+    data = read_toml(path, "recipe")
     try:
         return parse_recipe(data, folder=path.parent)
     except InputError as error:

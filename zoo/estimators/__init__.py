@@ -6,7 +6,8 @@ is not installed. The pieces compose as a TRN system's do, each with one job and
 swappable:
 
 - :class:`LandmarkLikelihood` scores position hypotheses against a frame's landmark matches,
-  :math:`\sum_l \log p(\epsilon_l(h) \mid x_l)`, in one ``set_log_prob`` call a frame;
+  :math:`\sum_l \log p(\epsilon_l(h) \mid x_l)`: each surface encoded once a frame
+  (:class:`FrameLikelihood`), every hypothesis set scored in one onnxruntime call;
 - :func:`frame_fix` maximises it over the search range, coarse to fine: the per-frame fix;
 - :class:`ParticleFilter` predicts with odometry, weighs by the likelihood, resamples
   systematically on a low effective sample size and roughens;
@@ -25,6 +26,7 @@ __all__ = [
     "FixSearch",
     "Flight",
     "FlightRecipe",
+    "FrameLikelihood",
     "LandmarkLikelihood",
     "Observation",
     "ParticleFilter",
@@ -43,7 +45,7 @@ from .fix import Fix, FixSearch, frame_fix
 from .flight import Flight, Observation
 from .flight_recipe import FlightRecipe, load_flight_recipe
 from .fly import FilterSettings, flight_table, fly
-from .likelihood import LandmarkLikelihood
+from .likelihood import FrameLikelihood, LandmarkLikelihood
 from .particle_filter import (
     ParticleFilter,
     UpdateReport,

@@ -2,7 +2,7 @@ r"""The per-frame fix: the camera position that maximises a frame's landmark lik
 
 The TRN system's own per-frame output, independent of any filter: over candidate positions
 within the search range of the predicted position, the maximiser of
-:math:`\sum_l \log p(\epsilon_l(h) \mid x_l)` (:class:`~zoo.estimators.LandmarkLikelihood`),
+:math:`\sum_l \log p(\epsilon_l(h) \mid x_l)` (:class:`~zoo.estimators.FrameLikelihood`),
 found coarse to fine. The coarse stage scores a one-pixel grid over the search range together
 with every landmark's own position fix :math:`m_l - z_l` (where its residual is zero), so a
 likelihood sharper than the grid still has a candidate on its peak; each fine stage scores a
@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from zoo.estimators.likelihood import LandmarkLikelihood
+from zoo.estimators.likelihood import FrameLikelihood
 
 
 @dataclass(frozen=True)
@@ -64,20 +64,12 @@ def _square(centre: np.ndarray, half: float, points: int) -> np.ndarray:
 
 
 def frame_fix(
-    likelihood: LandmarkLikelihood,
-    conditions: np.ndarray,
-    landmarks: np.ndarray,
-    matches: np.ndarray,
-    predicted: np.ndarray,
-    search: FixSearch | None = None,
+    likelihood: FrameLikelihood, predicted: np.ndarray, search: FixSearch | None = None
 ) -> Fix:
     r"""The position within the search range that maximises the frame's likelihood.
 
     Arguments:
-        likelihood: The landmark likelihood of a model.
-        conditions: The matches' surfaces :math:`(L, *C)`.
-        landmarks: Map positions :math:`(L, 2)`.
-        matches: Matched image locations :math:`(L, 2)`.
+        likelihood: The frame's likelihood (:meth:`~zoo.estimators.LandmarkLikelihood.frame`).
         predicted: The predicted camera position :math:`(2,)` the search is centred on.
         search: The search; :class:`FixSearch` defaults.
 
@@ -89,7 +81,7 @@ def frame_fix(
     predicted = np.asarray(predicted, dtype=np.float64)
     points = 2 * int(search.radius // search.step) + 1
     coarse = _square(predicted, search.step * (points // 2), points)
-    own = np.asarray(landmarks, np.float64) - np.asarray(matches, np.float64)
+    own = np.asarray(likelihood.landmarks, np.float64) - np.asarray(likelihood.matches, np.float64)
     own = own[np.abs(own - predicted).max(axis=1) <= search.radius]
     candidates = np.concatenate([coarse, own])
     scored = 0
@@ -98,7 +90,7 @@ def frame_fix(
         if stage > 0:
             candidates = _square(best, step, search.fine_points)
             step /= (search.fine_points - 1) / 2
-        values = likelihood(conditions, landmarks, matches, candidates)
+        values = likelihood(candidates)
         scored += len(candidates)
         index = int(np.argmax(values))
         if values[index] > best_value:

@@ -47,7 +47,6 @@ __all__ = [
 
 import math
 import re
-import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -55,6 +54,7 @@ from typing import Any
 
 from zoo.errors import InputError
 from zoo.estimators.terrain_map import TerrainMap
+from zoo.files import read_toml
 from zoo.trn import TERRAINS, CameraEffects, TRNConfig
 from zoo.trn.config import DEFAULT_TERRAIN_WEIGHTS
 
@@ -294,14 +294,7 @@ def load_flight_recipe(path: str | Path) -> FlightRecipe:
             and its matching patches.
     """
     path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as error:
-        raise InputError(f"cannot read flight recipe {path}: {error.strerror}") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as error:
-        raise InputError(f"flight recipe {path} does not parse: {error}") from None
+    data = read_toml(path, "flight recipe")
     try:
         recipe = parse_flight_recipe(data, folder=path.parent)
     except InputError as error:

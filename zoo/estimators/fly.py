@@ -28,7 +28,7 @@ from zoo.errors import InputError
 from zoo.estimators.fix import FixSearch, frame_fix
 from zoo.estimators.flight import Flight
 from zoo.estimators.flight_recipe import load_flight_recipe
-from zoo.estimators.likelihood import LandmarkLikelihood
+from zoo.estimators.likelihood import FrameLikelihood, LandmarkLikelihood
 from zoo.estimators.navigation import consistency, error_summary, lost_episodes, radial_errors
 from zoo.estimators.particle_filter import ParticleFilter
 from zoo.files import write_json
@@ -61,8 +61,8 @@ class FilterSettings:
     resample_threshold: float = 0.5
     roughening: float = 0.2
     stages: int = 1
-    proposal_fraction: float = 0.1
-    proposal_std: float = 0.25
+    proposal_fraction: float = 0.2
+    proposal_std: float = 0.1
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -83,21 +83,22 @@ class FlightRun:
     fix: np.ndarray
     landmarks: np.ndarray
     outliers: np.ndarray
+    encode_ms: np.ndarray
     likelihood_ms: np.ndarray
     update_ms: np.ndarray
     fix_ms: np.ndarray
     resampled: np.ndarray
 
 
-class _TimedLikelihood:
+class _Timed:
     r"""A frame's likelihood as the filter calls it, with the seconds spent in it."""
 
-    def __init__(self, likelihood: LandmarkLikelihood, inputs: tuple[np.ndarray, ...]) -> None:
-        self.likelihood, self.inputs, self.seconds = likelihood, inputs, 0.0
+    def __init__(self, likelihood: FrameLikelihood) -> None:
+        self.likelihood, self.seconds = likelihood, 0.0
 
     def __call__(self, particles: np.ndarray) -> np.ndarray:
         started = time.perf_counter()
-        values = self.likelihood(*self.inputs, particles)
+        values = self.likelihood(particles)
         self.seconds += time.perf_counter() - started
         return values
 
@@ -147,6 +148,7 @@ def fly_model(
         fix=np.zeros((frames, 2)),
         landmarks=np.zeros(frames, dtype=np.int64),
         outliers=np.zeros(frames, dtype=np.int64),
+        encode_ms=np.zeros(frames),
         likelihood_ms=np.zeros(frames),
         update_ms=np.zeros(frames),
         fix_ms=np.zeros(frames),
@@ -160,18 +162,22 @@ def fly_model(
         predicting = time.perf_counter() - started
         # Simulating the camera's view is the world's time, not the estimator's.
         observation = flight.observe(frame, predicted)
-        inputs = (observation.conditions, observation.landmarks, observation.matches)
         started = time.perf_counter()
-        fix = frame_fix(likelihood, *inputs, predicted, search)
+        frame_likelihood = likelihood.frame(
+            observation.conditions, observation.landmarks, observation.matches
+        )
+        encoded = time.perf_counter()
+        fix = frame_fix(frame_likelihood, predicted, search)
         fixed = time.perf_counter()
         if settings.proposal_fraction > 0 and np.isfinite(fix.log_likelihood):
             pf.propose(fix.position, proposal, settings.proposal_fraction)
-        frame_likelihood = _TimedLikelihood(likelihood, inputs)
-        report = pf.update(frame_likelihood)
+        timed = _Timed(frame_likelihood)
+        report = pf.update(timed)
         finished = time.perf_counter()
-        run.fix_ms[frame] = (fixed - started) * 1e3
+        run.encode_ms[frame] = (encoded - started) * 1e3
+        run.fix_ms[frame] = (fixed - encoded) * 1e3
         run.update_ms[frame] = (predicting + finished - fixed) * 1e3
-        run.likelihood_ms[frame] = frame_likelihood.seconds * 1e3
+        run.likelihood_ms[frame] = timed.seconds * 1e3
         run.filter_estimate[frame] = pf.mean
         run.filter_covariance[frame] = pf.covariance
         run.fix[frame] = fix.position
@@ -218,10 +224,11 @@ def summarise(
                 "resampled_frames": int(run.resampled.sum()),
             },
             "time_ms": {
+                "encode": _times(run.encode_ms),
                 "likelihood": _times(run.likelihood_ms),
                 "update": _times(run.update_ms),
                 "fix": _times(run.fix_ms),
-                "frame": _times(run.update_ms + run.fix_ms),
+                "frame": _times(run.encode_ms + run.fix_ms + run.update_ms),
             },
             "landmarks_per_frame": float(run.landmarks.mean()),
             "non_inlier_fraction": float(run.outliers.sum() / max(run.landmarks.sum(), 1)),

@@ -20,7 +20,7 @@ References:
     | Recursive Bayesian Estimation: Navigation and Tracking Applications (Bergman, 1999)
 """
 
-__all__ = ["LandmarkLikelihood"]
+__all__ = ["FrameLikelihood", "LandmarkLikelihood"]
 
 import numpy as np
 
@@ -30,25 +30,30 @@ from zoo.runtime import DensityModel
 K = 2
 r"""Image residuals are two-dimensional: row, then column."""
 
+GRAPHS = ("encode", "encoded_set_log_prob")
+r"""The graphs a landmark likelihood runs: each surface encoded once per frame, then scored."""
+
 
 class LandmarkLikelihood:
-    r"""Scores position hypotheses against a frame's landmark matches with an exported density.
+    r"""Scores position hypotheses against landmark matches with an exported density.
 
-    One :meth:`~zoo.runtime.DensityModel.set_log_prob` call per frame scores every hypothesis
-    against every landmark, each surface encoded once. A flow is scored by its log density,
-    never by sampling.
+    :meth:`frame` encodes a frame's surfaces once; the :class:`FrameLikelihood` it returns
+    scores any number of hypothesis sets against every landmark, one
+    ``encoded_set_log_prob`` call per set. A flow is scored by its log density, never by
+    sampling.
 
     Arguments:
-        model: An exported density of :math:`K = 2` pixel residuals, with a ``set_log_prob``
-            graph.
+        model: An exported density of :math:`K = 2` pixel residuals, with ``encode`` and
+            ``encoded_set_log_prob`` graphs.
 
     Raises:
-        InputError: The model's residuals are not two-dimensional, or it has no
-            ``set_log_prob`` graph (an export from before it existed).
+        InputError: The model's residuals are not two-dimensional, or it lacks those graphs
+            (an export from before they existed).
 
     Example:
         >>> likelihood = LandmarkLikelihood(DensityModel.load("export/gmm.trn-synthetic"))
-        >>> likelihood(conditions, landmarks, matches, particles)  # doctest: +SKIP
+        >>> frame = likelihood.frame(conditions, landmarks, matches)  # doctest: +SKIP
+        >>> frame(particles)  # (N,)  # doctest: +SKIP
     """
 
     def __init__(self, model: DensityModel) -> None:
@@ -56,10 +61,11 @@ class LandmarkLikelihood:
             raise InputError(
                 f"{model.model_id} models K = {model.K} residuals; landmark matches have K = 2"
             )
-        if "set_log_prob" not in model.graphs:
+        missing = [graph for graph in GRAPHS if graph not in model.graphs]
+        if missing:
             raise InputError(
-                f"{model.folder} has no set_log_prob graph; export the run again with "
-                "zoo export --onnx"
+                f"{model.folder} has no {' or '.join(missing)} graph; export the run again "
+                "with zoo export --onnx"
             )
         self.model = model
 
@@ -91,43 +97,56 @@ class LandmarkLikelihood:
         anchor = np.asarray(landmarks, np.float64) - np.asarray(matches, np.float64)
         return (anchor[:, None, :] - np.asarray(hypotheses, np.float64)[None]).astype(np.float32)
 
-    def per_landmark(
-        self,
-        conditions: np.ndarray,
-        landmarks: np.ndarray,
-        matches: np.ndarray,
-        hypotheses: np.ndarray,
-    ) -> np.ndarray:
-        r"""Each landmark's log likelihood :math:`\log p(\epsilon_l(h) \mid x_l)` :math:`(L, N)`.
+    def frame(
+        self, conditions: np.ndarray, landmarks: np.ndarray, matches: np.ndarray
+    ) -> "FrameLikelihood":
+        r"""A frame's likelihood, its surfaces encoded once.
 
         Arguments:
             conditions: The matches' surfaces :math:`(L, *C)`.
             landmarks: Map positions :math:`(L, 2)`.
             matches: Matched image locations :math:`(L, 2)`.
-            hypotheses: Camera positions :math:`(N, 2)`.
         """
-        residuals = self.residuals(landmarks, matches, hypotheses)
-        return self.model.set_log_prob(conditions, residuals)
+        return FrameLikelihood(self, self.model.encode(conditions), landmarks, matches)
 
-    def __call__(
+
+class FrameLikelihood:
+    r"""One frame's :math:`\log L(h) = \sum_l \log p(\epsilon_l(h) \mid x_l)` as a function of
+    the hypotheses, from the encoded surfaces: what a particle filter's update and a fix call.
+
+    Use :meth:`LandmarkLikelihood.frame`.
+
+    Arguments:
+        likelihood: The landmark likelihood.
+        features: The encoded surfaces :math:`(L, F)`.
+        landmarks: Map positions :math:`(L, 2)`.
+        matches: Matched image locations :math:`(L, 2)`.
+    """
+
+    def __init__(
         self,
-        conditions: np.ndarray,
+        likelihood: LandmarkLikelihood,
+        features: np.ndarray,
         landmarks: np.ndarray,
         matches: np.ndarray,
-        hypotheses: np.ndarray,
-    ) -> np.ndarray:
-        r"""The frame's log likelihood :math:`\log L(h)` :math:`(N,)`, float64.
+    ) -> None:
+        self.likelihood, self.features = likelihood, features
+        self.landmarks, self.matches = landmarks, matches
+
+    def per_landmark(self, hypotheses: np.ndarray) -> np.ndarray:
+        r"""Each landmark's log likelihood :math:`\log p(\epsilon_l(h) \mid x_l)` :math:`(L, N)`
+        at hypotheses :math:`(N, 2)`."""
+        residuals = self.likelihood.residuals(self.landmarks, self.matches, hypotheses)
+        return self.likelihood.model.encoded_set_log_prob(self.features, residuals)
+
+    def __call__(self, hypotheses: np.ndarray) -> np.ndarray:
+        r"""The frame's log likelihood :math:`\log L(h)` :math:`(N,)`, float64, at hypotheses
+        :math:`(N, 2)`.
 
         A landmark whose density is zero under every hypothesis (a bounded family's residual
         beyond its bounds everywhere) says nothing about where the camera is, and is left out
         rather than ruling out every hypothesis.
-
-        Arguments:
-            conditions: The matches' surfaces :math:`(L, *C)`.
-            landmarks: Map positions :math:`(L, 2)`.
-            matches: Matched image locations :math:`(L, 2)`.
-            hypotheses: Camera positions :math:`(N, 2)`.
         """
-        terms = self.per_landmark(conditions, landmarks, matches, hypotheses)
+        terms = self.per_landmark(hypotheses)
         informative = np.isfinite(terms).any(axis=1)
         return terms[informative].sum(axis=0, dtype=np.float64)

@@ -108,7 +108,8 @@ def probe_inputs(
 
     ``log_prob``, ``params`` and ``bin_probs`` take ``batch`` rows; ``grid_log_prob`` takes
     a grid of ``batch / 10`` residuals under 10 conditions (one residual and one condition
-    for a batch under 100), and ``set_log_prob`` as many, each condition its own; ``sample`` draws 4 samples for each of ``batch / 4`` conditions
+    for a batch under 100), and ``set_log_prob`` as many, each condition its own (and
+    ``encoded_set_log_prob`` the features of those conditions); ``sample`` draws 4 samples for each of ``batch / 4`` conditions
     (one for a batch under 8).
     """
     generator = torch.Generator().manual_seed(seed + out_of_bounds)
@@ -119,13 +120,15 @@ def probe_inputs(
             _conditions(model, conditions, far, generator),
             _residuals(model, batch // conditions, out_of_bounds, generator),
         )
-    if spec.name == "set_log_prob":
+    if spec.name in ("set_log_prob", "encoded_set_log_prob"):
         conditions = 10 if batch >= 100 else 1
         residuals = _residuals(model, batch, out_of_bounds, generator)
-        return (
-            _conditions(model, conditions, far, generator),
-            residuals.reshape(conditions, batch // conditions, model.K),
-        )
+        condition = _conditions(model, conditions, far, generator)
+        if spec.name == "encoded_set_log_prob":
+            # The features of conditions, as the encode graph gives them.
+            with torch.no_grad():
+                condition = model.encode(condition)
+        return condition, residuals.reshape(conditions, batch // conditions, model.K)
     if spec.name == "sample":
         rows, n = (batch // 4, 4) if batch >= 8 else (batch, 1)
         return (

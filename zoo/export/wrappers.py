@@ -10,6 +10,8 @@ condition).
 
 __all__ = [
     "BinProbs",
+    "Encode",
+    "EncodedSetLogProb",
     "GraphSpec",
     "GridLogProb",
     "LogProb",
@@ -92,6 +94,22 @@ class SetLogProb(_Wrapper):
         return self.model.set_log_prob(condition, residual)
 
 
+class Encode(_Wrapper):
+    r"""``encode(condition)``: :math:`(B, *C)` to the features :math:`(B, F)` that
+    ``encoded_set_log_prob`` takes."""
+
+    def forward(self, condition: Tensor) -> Tensor:
+        return self.model.encode(condition)
+
+
+class EncodedSetLogProb(_Wrapper):
+    r"""``encoded_set_log_prob(features, residual)``: ``set_log_prob`` from the features of
+    ``encode`` :math:`(B, F)`, so that conditions scored several times are encoded once."""
+
+    def forward(self, features: Tensor, residual: Tensor) -> Tensor:
+        return self.model.encoded_set_log_prob(features, residual)
+
+
 class Params(_Wrapper):
     r"""``params(condition)``: the mixture outputs of :data:`PARAMS` in order."""
 
@@ -153,7 +171,8 @@ def _noise(family: str, K: int) -> tuple[type[_Wrapper], tuple[NoiseSpec, ...]]:
 def graph_specs(model: DensityModel) -> list[GraphSpec]:
     r"""The graphs of a model's family, in export order.
 
-    Every family has ``log_prob``, ``grid_log_prob``, ``set_log_prob`` and ``sample``; the Gaussian families add
+    Every family has ``log_prob``, ``grid_log_prob``, ``set_log_prob``, ``encode``,
+    ``encoded_set_log_prob`` and ``sample``; the Gaussian families add
     ``params`` and the discretized family ``bin_probs``.
 
     Raises:
@@ -179,6 +198,21 @@ def graph_specs(model: DensityModel) -> list[GraphSpec]:
             "set_log_prob",
             SetLogProb(model),
             (condition, TensorSpec("residual", ("batch", "grid", K))),
+            (TensorSpec("log_prob", ("batch", "grid")),),
+        ),
+        GraphSpec(
+            "encode",
+            Encode(model),
+            (condition,),
+            (TensorSpec("features", ("batch", model.features)),),
+        ),
+        GraphSpec(
+            "encoded_set_log_prob",
+            EncodedSetLogProb(model),
+            (
+                TensorSpec("features", ("batch", model.features)),
+                TensorSpec("residual", ("batch", "grid", K)),
+            ),
             (TensorSpec("log_prob", ("batch", "grid")),),
         ),
         GraphSpec(

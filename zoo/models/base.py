@@ -139,6 +139,11 @@ class DensityModel(nn.Module):
         r"""Log density of each condition's own set of residuals: conditions :math:`(C, *C_x)`,
         residuals :math:`(C, G, K)`, returns :math:`(C, G)`. Each condition is encoded once:
         the landmarks of a frame, each against every position hypothesis of a filter."""
+        return self.encoded_set_log_prob(self.encode(x), eps)
+
+    def encoded_set_log_prob(self, h: Tensor, eps: Tensor) -> Tensor:
+        r""":meth:`set_log_prob` from encoded conditions :math:`(C, F)` (:meth:`encode`), so that
+        an estimator that scores the same conditions several times encodes them once."""
         raise NotImplementedError
 
     def forward(self, x: Tensor, eps: Tensor) -> Tensor:

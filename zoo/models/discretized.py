@@ -174,8 +174,8 @@ class Discretized(DensityModel):
         inside = ((eps >= self.lower) & (eps <= self.upper)).all(dim=-1)
         return torch.where(inside, log_p - torch.log(self.bin_width).sum(), -torch.inf)
 
-    def set_log_prob(self, x: Tensor, eps: Tensor) -> Tensor:
-        log_p = torch.log_softmax(self.decoder(self.encode(x)).flatten(1), dim=-1)
+    def encoded_set_log_prob(self, h: Tensor, eps: Tensor) -> Tensor:
+        log_p = torch.log_softmax(self.decoder(h).flatten(1), dim=-1)
         log_p = log_p.gather(-1, self.bin_index(eps))
         inside = ((eps >= self.lower) & (eps <= self.upper)).all(dim=-1)
         return torch.where(inside, log_p - torch.log(self.bin_width).sum(), -torch.inf)

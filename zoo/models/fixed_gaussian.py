@@ -48,18 +48,23 @@ class FixedGaussian(LDLMixture):
         if background:
             self.register_buffer("background_weight", torch.tensor(0.5))
         self.fit_summary: dict[str, Any] = {}
+        self.features = 1
 
     def hyperparameters(self) -> dict[str, Any]:
         return {"background": self.background}
 
-    def mixture(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    def encode(self, x: Tensor) -> Tensor:
+        r"""One zero feature per condition :math:`(B, 1)`: the density ignores the condition."""
+        return self.residual_mean.new_zeros(x.shape[0], 1)
+
+    def encoded_mixture(self, h: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         lower_raw, log_d = ldl_scale(self.lower_raw, self.log_d, 1 / self.residual_std)
         if self.background:
             w = self.background_weight
             log_weight = torch.stack([torch.log1p(-w), torch.log(w)])
         else:
             log_weight = torch.zeros_like(self.log_d[:1])
-        batch = x.shape[0]
+        batch = h.shape[0]
         return (
             log_weight.expand(batch, -1),
             self.standardise(self.mean).expand(batch, 1, -1),

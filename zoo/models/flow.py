@@ -321,10 +321,9 @@ class Flow(DensityModel):
         z = self.standardise(eps).expand(x.shape[0], *eps.shape)
         return self._base_log_prob(*self._latent(h, z))
 
-    def set_log_prob(self, x: Tensor, eps: Tensor) -> Tensor:
+    def encoded_set_log_prob(self, h: Tensor, eps: Tensor) -> Tensor:
         # (C, 1, F) features broadcast over each condition's own G residuals.
-        h = self.encode(x).unsqueeze(1)
-        return self._base_log_prob(*self._latent(h, self.standardise(eps)))
+        return self._base_log_prob(*self._latent(h.unsqueeze(1), self.standardise(eps)))
 
     def noise(self, batch: int, n: int, generator: torch.Generator | None = None) -> tuple[Tensor]:
         r"""Standard normal latents :math:`(B, n, K)`."""

@@ -44,7 +44,10 @@ class Gaussian(DensityModel):
     def gaussian(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         r"""The mean :math:`(B, K)`, ``lower_raw`` :math:`(B, K(K-1)/2)` and ``log_d``
         :math:`(B, K)` in standard units."""
-        mean, lower_raw, log_d = self.head(self.encode(x)).split(self.sizes, -1)
+        return self._gaussian(self.encode(x))
+
+    def _gaussian(self, h: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        mean, lower_raw, log_d = self.head(h).split(self.sizes, -1)
         return mean, lower_raw, log_diagonal(log_d)
 
     def log_prob(self, x: Tensor, eps: Tensor) -> Tensor:
@@ -54,8 +57,9 @@ class Gaussian(DensityModel):
         parameters = (t.unsqueeze(1) for t in self.gaussian(x))
         return ldl_log_prob(self.standardise(eps), *parameters) + self.log_jacobian()
 
-    # (C, 1, ...) parameters broadcast against (C, G, K) residuals as against shared (G, K) ones.
-    set_log_prob = grid_log_prob
+    def encoded_set_log_prob(self, h: Tensor, eps: Tensor) -> Tensor:
+        parameters = (t.unsqueeze(1) for t in self._gaussian(h))
+        return ldl_log_prob(self.standardise(eps), *parameters) + self.log_jacobian()
 
     def noise(self, batch: int, n: int, generator: torch.Generator | None = None) -> tuple[Tensor]:
         r"""Standard normal ``z`` :math:`(B, n, K)`."""

@@ -58,6 +58,10 @@ class LDLMixture(DensityModel):
         r"""The log-weights :math:`(B, M)` of the :math:`N` Gaussians then the background, if
         any, and the Gaussians' means :math:`(B, N, K)`, ``lower_raw`` :math:`(B, N, K(K-1)/2)`
         and ``log_d`` :math:`(B, N, K)` in standard units."""
+        return self.encoded_mixture(self.encode(x))
+
+    def encoded_mixture(self, h: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        r""":meth:`mixture` from encoded conditions :math:`(B, F)`."""
         raise NotImplementedError
 
     def log_prob(self, x: Tensor, eps: Tensor) -> Tensor:
@@ -67,8 +71,9 @@ class LDLMixture(DensityModel):
         parameters = (t.unsqueeze(1) for t in self.mixture(x))
         return self._log_density(*parameters, eps)
 
-    # (C, 1, ...) parameters broadcast against (C, G, K) residuals as against shared (G, K) ones.
-    set_log_prob = grid_log_prob
+    def encoded_set_log_prob(self, h: Tensor, eps: Tensor) -> Tensor:
+        parameters = (t.unsqueeze(1) for t in self.encoded_mixture(h))
+        return self._log_density(*parameters, eps)
 
     def _log_density(
         self, log_weight: Tensor, mean: Tensor, lower_raw: Tensor, log_d: Tensor, eps: Tensor
@@ -185,8 +190,8 @@ class GaussianMixture(LDLMixture):
             "background": self.background,
         }
 
-    def mixture(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        h = self.head(self.encode(x))
+    def encoded_mixture(self, h: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        h = self.head(h)
         size = self.components * sum(self.sizes)
         gaussians = h[:, :size].unflatten(-1, (self.components, sum(self.sizes)))
         mean, lower_raw, log_d = gaussians.split(self.sizes, -1)
