@@ -108,7 +108,7 @@ def test_fix_finds_the_weighted_mean_of_gaussian_landmarks():
     weights = 1 / sigma**2
     want = (weights[:, None] * own).sum(0) / weights.sum()
     np.testing.assert_allclose(fix.position, want, atol=1 / 512)
-    assert fix.hypotheses == 17 * 17 + L + 3 * 17 * 17
+    assert fix.hypotheses == 17 * 17 + L + 5 * 9 * 9
 
 
 def test_fix_ignores_outliers_that_a_heavy_tail_explains():

@@ -1,5 +1,7 @@
 r"""Tests for the zoo.models.ldl module."""
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -9,9 +11,11 @@ from zoo.models.ldl import (
     LOG_D_BOUNDS,
     ldl_covariance,
     ldl_log_prob,
+    ldl_quadratic,
     ldl_sample,
     ldl_scale,
     log_diagonal,
+    quadratic_features,
     unit_lower,
 )
 
@@ -100,3 +104,16 @@ def test_log_diagonal():
     raw = raw.float().requires_grad_()
     log_diagonal(raw).sum().backward()
     assert torch.all(raw.grad[1:-1] > 0)
+
+
+@pytest.mark.parametrize("K", [1, 2, 3])
+def test_quadratic_coefficients_give_the_ldl_log_density(K):
+    generator = torch.Generator().manual_seed(K)
+    shape = (4, 5)
+    mean = torch.randn(*shape, K, generator=generator, dtype=torch.float64)
+    lower_raw = torch.randn(*shape, K * (K - 1) // 2, generator=generator, dtype=torch.float64)
+    log_d = torch.randn(*shape, K, generator=generator, dtype=torch.float64)
+    z = 3 * torch.randn(*shape, K, generator=generator, dtype=torch.float64)
+    quadratic = (quadratic_features(z) * ldl_quadratic(mean, lower_raw, log_d)).sum(-1)
+    log_prob = -0.5 * (quadratic + log_d.sum(-1) + K * math.log(2 * math.pi))
+    torch.testing.assert_close(log_prob, ldl_log_prob(z, mean, lower_raw, log_d))

@@ -39,8 +39,8 @@ class FixSearch:
 
     radius: float = 16.0
     step: float = 2.0
-    refinements: int = 3
-    fine_points: int = 17
+    refinements: int = 5
+    fine_points: int = 9
 
     def __post_init__(self) -> None:
         if not (self.radius > 0 and self.step > 0 and self.step <= self.radius):

@@ -10,13 +10,15 @@ from scipy.special import ndtri
 from scipy.stats import qmc
 from torch import Tensor, nn
 
-from zoo.models.base import DataSpec, DensityModel
+from zoo.models.base import LOG_TWO_PI, DataSpec, DensityModel
 from zoo.models.ldl import (
     ldl_covariance,
     ldl_log_prob,
+    ldl_quadratic,
     ldl_sample,
     ldl_scale,
     log_diagonal,
+    quadratic_features,
     unit_lower,
 )
 
@@ -72,8 +74,16 @@ class LDLMixture(DensityModel):
         return self._log_density(*parameters, eps)
 
     def encoded_set_log_prob(self, h: Tensor, eps: Tensor) -> Tensor:
-        parameters = (t.unsqueeze(1) for t in self.encoded_mixture(h))
-        return self._log_density(*parameters, eps)
+        r"""Each Gaussian's log density is linear in the monomials of the standardised
+        residual (:func:`~zoo.models.ldl.ldl_quadratic`), so a condition's :math:`G` residuals
+        under its :math:`N` Gaussians are one matrix product :math:`(G, F) \times (F, N)`."""
+        log_weight, mean, lower_raw, log_d = self.encoded_mixture(h)
+        N = mean.shape[-2]
+        coefficients = -0.5 * ldl_quadratic(mean, lower_raw, log_d)
+        bias = log_weight[:, :N] - 0.5 * (log_d.sum(-1) + self.K * LOG_TWO_PI)
+        features = quadratic_features(self.standardise(eps))
+        terms = features @ coefficients.mT + (bias + self.log_jacobian()).unsqueeze(1)
+        return self._mix(terms, log_weight.unsqueeze(1), eps)
 
     def _log_density(
         self, log_weight: Tensor, mean: Tensor, lower_raw: Tensor, log_d: Tensor, eps: Tensor
@@ -83,6 +93,12 @@ class LDLMixture(DensityModel):
         N = mean.shape[-2]
         z = self.standardise(eps).unsqueeze(-2)
         terms = log_weight[..., :N] + ldl_log_prob(z, mean, lower_raw, log_d) + self.log_jacobian()
+        return self._mix(terms, log_weight, eps)
+
+    def _mix(self, terms: Tensor, log_weight: Tensor, eps: Tensor) -> Tensor:
+        r"""The log of the mixture from the Gaussians' weighted log densities ``terms``
+        :math:`(..., N)` at residuals ``eps`` :math:`(..., K)`, with the background's."""
+        N = terms.shape[-1]
         if self.background:
             inside = ((eps >= self.lower_bound) & (eps <= self.upper_bound)).all(-1)
             # The volume of the very box that decides inside, in the module's precision.

@@ -15,6 +15,8 @@ __all__ = [
     "LOG_D_BOUNDS",
     "ldl_covariance",
     "ldl_log_prob",
+    "ldl_quadratic",
+    "quadratic_features",
     "ldl_sample",
     "ldl_scale",
     "log_diagonal",
@@ -93,6 +95,55 @@ def ldl_log_prob(z: Tensor, mean: Tensor, lower_raw: Tensor, log_d: Tensor) -> T
         w.append(row)
     quadratic = (torch.stack(w, -1).square() * torch.exp(-log_d)).sum(-1)
     return -0.5 * (quadratic + log_d.sum(-1) + K * math.log(2 * math.pi))
+
+
+@cache
+def _pairs(K: int) -> tuple[tuple[int, int], ...]:
+    return tuple((i, j) for i in range(K) for j in range(i, K))
+
+
+def quadratic_features(z: Tensor) -> Tensor:
+    r"""The monomials :math:`\phi(z) = (z_i z_j)_{i \leq j}, (z_k)_k, 1` :math:`(..., F)`,
+    :math:`F = K(K+1)/2 + K + 1`, in which every quadratic form of :func:`ldl_quadratic` is
+    linear."""
+    products = [z[..., i] * z[..., j] for i, j in _pairs(z.shape[-1])]
+    return torch.stack([*products, *z.unbind(-1), torch.ones_like(z[..., 0])], -1)
+
+
+def ldl_quadratic(mean: Tensor, lower_raw: Tensor, log_d: Tensor) -> Tensor:
+    r"""The coefficients :math:`c` :math:`(..., F)` with
+    :math:`(z - \mu)^\top \Sigma^{-1} (z - \mu) = c \cdot \phi(z)` (:func:`quadratic_features`).
+
+    With the precision :math:`P = L^{-\top} D^{-1} L^{-1}`, the form is
+    :math:`z^\top P z - 2 \mu^\top P z + \mu^\top P \mu`: a Gaussian's log density at many
+    points is then one matrix product with their monomials, which onnxruntime runs far
+    faster than the forward substitution of :func:`ldl_log_prob` at every point. The columns
+    of :math:`L^{-1}` come from the same forward substitution, on the unit vectors.
+
+    Arguments:
+        mean: Means :math:`(..., K)`.
+        lower_raw: Strictly-lower entries of :math:`L`, :math:`(..., K(K-1)/2)`.
+        log_d: Log-diagonal of :math:`D`, :math:`(..., K)`.
+    """
+    K = mean.shape[-1]
+    # Row k of L^{-1}, by forward substitution on the identity: m_k = e_k - sum_j L_kj m_j.
+    eye = _constant(np.eye(K), mean)
+    rows: list[Tensor] = []
+    for k in range(K):
+        row = eye[k].expand(*lower_raw.shape[:-1], K)
+        if k > 0:
+            start = k * (k - 1) // 2
+            entries = lower_raw[..., start : start + k].unsqueeze(-1)
+            row = row - (entries * torch.stack(rows, -2)).sum(-2)
+        rows.append(row)
+    inverse = torch.stack(rows, -2)
+    # P_ij = sum_k M_ki M_kj / d_k, with M = L^{-1} (row k of it on axis -3).
+    weighted = inverse.unsqueeze(-1) * torch.exp(-log_d)[..., None, None]
+    precision = (weighted * inverse.unsqueeze(-2)).sum(-3)
+    linear = -2 * (precision * mean.unsqueeze(-1)).sum(-2)
+    constant = (linear * mean).sum(-1) * -0.5
+    squares = [precision[..., i, j] * (1 if i == j else 2) for i, j in _pairs(K)]
+    return torch.stack([*squares, *linear.unbind(-1), constant], -1)
 
 
 def ldl_sample(mean: Tensor, lower_raw: Tensor, log_d: Tensor, z: Tensor) -> Tensor:
