@@ -125,3 +125,21 @@ def test_bad_input_gets_one_line_exit_2_and_keeps_earlier_results(
     assert run(["fly", str(TINY), "--out", str(out)]) == 2  # no --model: the parser's usage
     assert (out / "flight.json").read_text() == "earlier results"
     assert sorted(p.name for p in out.iterdir()) == ["flight.json"]
+
+
+def test_frames_without_landmarks_keep_the_prediction(models, tmp_path):
+    recipe = tmp_path / "bare.toml"
+    recipe.write_text(TINY.read_text().replace("[landmarks]", "[landmarks]\nmin_texture = 1e9"))
+    flight = Flight.from_recipe(load_flight_recipe(recipe))
+    assert len(flight.landmarks) == 0
+    settings = FilterSettings(particles=100)
+    run = fly_model(flight, DensityModel.load(models["gmm"]), settings, FixSearch())
+    assert (run.landmarks == 0).all() and not run.resampled.any()
+    np.testing.assert_array_equal(run.fix, run.filter_estimate)
+    # The filter follows the odometry alone: its mean leaves dead reckoning only by the mean of
+    # its particles' process noise, a random walk of sigma sqrt(frames / particles) per axis.
+    odometry = flight.recipe.odometry
+    sigma = np.sqrt(odometry.noise**2 + odometry.bias**2 + odometry.bias_walk**2)
+    walk = sigma * np.sqrt(len(flight.truth) / settings.particles)
+    drift = np.abs(run.filter_estimate - flight.dead_reckoning)
+    assert drift.max() < 4 * walk

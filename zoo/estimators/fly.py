@@ -76,13 +76,17 @@ class FilterSettings:
 
 @dataclass
 class FlightRun:
-    r"""One estimator's flight: per-frame estimates, errors and times."""
+    r"""One estimator's flight: per frame the filter's estimate and covariance, the fix, the
+    landmarks matched and how many of them were not inliers, the times in milliseconds of
+    encoding the surfaces, of the likelihood calls, of the filter's update (prediction,
+    proposal and update) and of the fix, and whether the filter resampled. A frame without
+    landmarks keeps the prediction as both estimates."""
 
     filter_estimate: np.ndarray
     filter_covariance: np.ndarray
     fix: np.ndarray
     landmarks: np.ndarray
-    outliers: np.ndarray
+    non_inliers: np.ndarray
     encode_ms: np.ndarray
     likelihood_ms: np.ndarray
     update_ms: np.ndarray
@@ -147,7 +151,7 @@ def fly_model(
         filter_covariance=np.zeros((frames, 2, 2)),
         fix=np.zeros((frames, 2)),
         landmarks=np.zeros(frames, dtype=np.int64),
-        outliers=np.zeros(frames, dtype=np.int64),
+        non_inliers=np.zeros(frames, dtype=np.int64),
         encode_ms=np.zeros(frames),
         likelihood_ms=np.zeros(frames),
         update_ms=np.zeros(frames),
@@ -162,28 +166,28 @@ def fly_model(
         predicting = time.perf_counter() - started
         # Simulating the camera's view is the world's time, not the estimator's.
         observation = flight.observe(frame, predicted)
-        started = time.perf_counter()
-        frame_likelihood = likelihood.frame(
-            observation.conditions, observation.landmarks, observation.matches
-        )
-        encoded = time.perf_counter()
-        fix = frame_fix(frame_likelihood, predicted, search)
-        fixed = time.perf_counter()
-        if settings.proposal_fraction > 0 and np.isfinite(fix.log_likelihood):
-            pf.propose(fix.position, proposal, settings.proposal_fraction)
-        timed = _Timed(frame_likelihood)
-        report = pf.update(timed)
-        finished = time.perf_counter()
-        run.encode_ms[frame] = (encoded - started) * 1e3
-        run.fix_ms[frame] = (fixed - encoded) * 1e3
-        run.update_ms[frame] = (predicting + finished - fixed) * 1e3
-        run.likelihood_ms[frame] = timed.seconds * 1e3
-        run.filter_estimate[frame] = pf.mean
-        run.filter_covariance[frame] = pf.covariance
-        run.fix[frame] = fix.position
+        run.filter_estimate[frame], run.fix[frame] = predicted, predicted
         run.landmarks[frame] = len(observation.landmarks)
-        run.outliers[frame] = int((observation.match_class != 0).sum())
-        run.resampled[frame] = report.resampled
+        run.non_inliers[frame] = int((observation.match_class != 0).sum())
+        if len(observation.landmarks) > 0:
+            started = time.perf_counter()
+            frame_likelihood = likelihood.frame(
+                observation.conditions, observation.landmarks, observation.matches
+            )
+            encoded = time.perf_counter()
+            fix = frame_fix(frame_likelihood, predicted, search)
+            fixed = time.perf_counter()
+            if settings.proposal_fraction > 0 and np.isfinite(fix.log_likelihood):
+                pf.propose(fix.position, proposal, settings.proposal_fraction)
+            timed = _Timed(frame_likelihood)
+            run.resampled[frame] = pf.update(timed).resampled
+            finished = time.perf_counter()
+            run.encode_ms[frame] = (encoded - started) * 1e3
+            run.fix_ms[frame] = (fixed - encoded) * 1e3
+            run.update_ms[frame] = (predicting + finished - fixed) * 1e3
+            run.likelihood_ms[frame] = timed.seconds * 1e3
+            run.filter_estimate[frame], run.fix[frame] = pf.mean, fix.position
+        run.filter_covariance[frame] = pf.covariance
         if advance is not None:
             advance()
     return run
@@ -231,7 +235,7 @@ def summarise(
                 "frame": _times(run.encode_ms + run.fix_ms + run.update_ms),
             },
             "landmarks_per_frame": float(run.landmarks.mean()),
-            "non_inlier_fraction": float(run.outliers.sum() / max(run.landmarks.sum(), 1)),
+            "non_inlier_fraction": float(run.non_inliers.sum() / max(run.landmarks.sum(), 1)),
             "series": {
                 "fix_error": fix.round(4).tolist(),
                 "filter_error": filtered.round(4).tolist(),
