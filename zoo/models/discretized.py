@@ -146,13 +146,20 @@ class Discretized(DensityModel):
         strides = torch.tensor([float(bins ** (self.K - 1 - k)) for k in range(self.K)])
         self.register_buffer("strides", strides, persistent=False)
         self.decoder = UpsamplingDecoder(self.features, self.K, bins)
+        # What encode gives: every bin's log probability, all the work a condition takes.
+        self.features = bins**self.K
 
     def hyperparameters(self) -> dict[str, Any]:
         return {**super().hyperparameters(), "bins": self.bins}
 
+    def encode(self, x: Tensor) -> Tensor:
+        r"""The log bin probabilities :math:`(B, N^K)`, row-major, of conditions
+        :math:`(B, *C)`: encoder and decoder, so that scoring residuals is a look-up."""
+        return torch.log_softmax(self.decoder(super().encode(x)).flatten(1), dim=-1)
+
     def bin_probs(self, x: Tensor) -> Tensor:
         r"""The bin probabilities :math:`(B, N, \dots, N)` given conditions :math:`(B, *C)`."""
-        logits = self.decoder(self.encode(x))
+        logits = self.decoder(super().encode(x))
         return torch.softmax(logits.flatten(1), dim=-1).view_as(logits)
 
     def bin_index(self, eps: Tensor) -> Tensor:
@@ -163,20 +170,17 @@ class Discretized(DensityModel):
         return (n * self.strides).sum(dim=-1).long()
 
     def log_prob(self, x: Tensor, eps: Tensor) -> Tensor:
-        log_p = torch.log_softmax(self.decoder(self.encode(x)).flatten(1), dim=-1)
-        log_p = log_p.gather(-1, self.bin_index(eps).unsqueeze(-1)).squeeze(-1)
+        log_p = self.encode(x).gather(-1, self.bin_index(eps).unsqueeze(-1)).squeeze(-1)
         inside = ((eps >= self.lower) & (eps <= self.upper)).all(dim=-1)
         return torch.where(inside, log_p - torch.log(self.bin_width).sum(), -torch.inf)
 
     def grid_log_prob(self, x: Tensor, eps: Tensor) -> Tensor:
-        log_p = torch.log_softmax(self.decoder(self.encode(x)).flatten(1), dim=-1)
-        log_p = log_p[:, self.bin_index(eps)]
+        log_p = self.encode(x)[:, self.bin_index(eps)]
         inside = ((eps >= self.lower) & (eps <= self.upper)).all(dim=-1)
         return torch.where(inside, log_p - torch.log(self.bin_width).sum(), -torch.inf)
 
     def encoded_set_log_prob(self, h: Tensor, eps: Tensor) -> Tensor:
-        log_p = torch.log_softmax(self.decoder(h).flatten(1), dim=-1)
-        log_p = log_p.gather(-1, self.bin_index(eps))
+        log_p = h.gather(-1, self.bin_index(eps))
         inside = ((eps >= self.lower) & (eps <= self.upper)).all(dim=-1)
         return torch.where(inside, log_p - torch.log(self.bin_width).sum(), -torch.inf)
 
