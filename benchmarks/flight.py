@@ -10,10 +10,11 @@ radius), 95%-ellipse coverage and NEES, and the time per frame on one core (onnx
 numpy on one thread; the likelihood call, the filter update, the fix and both together). It
 also flies the best learned model with a plain bootstrap filter (no proposal about the fix) and
 with progressive correction, to measure what the proposal buys, and times the flight simulator
-itself. Prints the tables and writes benchmarks/results/flight.json, and the first seed's
-tracks, errors and their CDFs in benchmarks/results/flight/. The filter's proposal settings
-(`FilterSettings`) were chosen on the first 40 frames of seed 7373, which the default seeds
-leave out.
+itself, and the fix error of an oracle that averages the true inliers (the floor of any
+density that weighs inliers alike). Prints the tables and writes benchmarks/results/flight.json,
+and the first seed's tracks, errors and their CDFs in benchmarks/results/flight/. The filter's
+proposal settings (`FilterSettings`) were chosen on the first 40 frames of seed 7373, which the
+default seeds leave out.
 
     python benchmarks/flight.py [--seeds 7374 7375 7376] [--frames 200] [--models DIR ...]
 """
@@ -105,6 +106,27 @@ def fly_seeds(recipe, seeds, models, settings, console, figures=None) -> list[di
     return results
 
 
+def inlier_mean_floor(recipe, seeds) -> dict:
+    """The fix error of an oracle that knows which matches are inliers and averages their
+    positions: |mean of the inliers' true residuals| per frame, with windows 0.03 px from the
+    truth (about where the filters place them). No density that weighs inliers alike can beat
+    it; what a learned density gains beyond it comes from weighing each inlier by its own
+    precision."""
+    errors, inliers = [], []
+    for seed in seeds:
+        flight = Flight.from_recipe(dataclasses.replace(recipe, seed=seed))
+        rng = np.random.default_rng(0)
+        for frame in range(len(flight.truth)):
+            predicted = flight.truth[frame] + rng.normal(0, 0.03, 2)
+            observation = flight.observe(frame, predicted)
+            inlier = observation.match_class == 0
+            inliers.append(int(inlier.sum()))
+            if inlier.any():
+                mean = observation.truth_residual[inlier].astype(np.float64).mean(axis=0)
+                errors.append(float(np.hypot(*mean)))
+    return {**error_summary(np.array(errors)), "inliers_per_frame": float(np.mean(inliers))}
+
+
 def simulator_speed(recipe, frames: int) -> dict:
     """Frames per CPU second of `Flight.observe` at the recipe's landmarks per frame."""
     flight = Flight.from_recipe(recipe)
@@ -188,6 +210,10 @@ def main() -> None:
     best_fix = min(float(np.median(e)) for e in fixes.values())
     best_filter = min(float(np.median(e)) for e in filters.values())
     rows = {name: pooled(per_seed, name, best_fix, best_filter) for name in models}
+    dead_reckoning = error_summary(
+        np.concatenate([s["dead_reckoning"]["series"] for s in per_seed])
+    )
+    console.print(f"dead reckoning: CEP50 {dead_reckoning['cep50']:.2f} px")
 
     learned = [name for name in rows if name != BASELINE]
     best = min(learned, key=lambda name: rows[name]["fix"]["cep50"])
@@ -219,6 +245,11 @@ def main() -> None:
         ablation[label] = pooled(runs, best, best_fix, float(np.median(errors)))
 
     simulator = simulator_speed(recipe, 100)
+    floor = inlier_mean_floor(recipe, args.seeds)
+    console.print(
+        f"inlier-mean oracle fix: CEP50 {floor['cep50']:.4f}, p90 {floor['p90']:.4f} px over "
+        f"{floor['inliers_per_frame']:.1f} inliers a frame"
+    )
     flow = [name for name in rows if name.startswith("flow.")]
     fast = [name for name in rows if name.split(".")[0] in ("gaussian", "gmm", "discretized")]
     coverage = [rows[name]["filter"]["coverage_95"] for name in learned]
@@ -291,10 +322,12 @@ def main() -> None:
             "load_average": list(os.getloadavg()),
         },
         "models": rows,
+        "dead_reckoning": dead_reckoning,
         "reductions_vs_baseline": reductions,
         "best_learned": best,
         "filter_variants": ablation,
         "simulator": simulator,
+        "inlier_mean_oracle_fix": floor,
         "targets": targets,
         "per_seed": [
             {
