@@ -238,6 +238,31 @@ def fly_command(
     console.print(f"wrote {results['out']}/flight.json, tracks.png, errors.png and cdf.png")
 
 
+@app.command("card")
+def card_command(
+    run_dir: Annotated[Path, typer.Argument(help="A run folder (scored by zoo eval).")],
+    export: Annotated[
+        Path | None, typer.Option(help="Its export folder: the card becomes its README.md.")
+    ] = None,
+    out: Annotated[Path | None, typer.Option(help="Card file [cards/models/<id>.md].")] = None,
+) -> None:
+    r"""Write the model card of a run, from its files (and its export's)."""
+    from zoo.card import write_model_card
+
+    for path in write_model_card(run_dir, export=export, out=out):
+        console.print(f"wrote {path}")
+
+
+@app.command("models")
+def models_command(
+    root: Annotated[Path, typer.Argument(help="A folder of export folders.")] = Path("export"),
+) -> None:
+    r"""List the exported models under a folder, with their test NLL and latency."""
+    from zoo.catalogue import catalogue, catalogue_table
+
+    console.print(catalogue_table(catalogue(root), root))
+
+
 @app.command()
 def quickstart(
     out: Annotated[Path, typer.Option(help="Folder for datasets/ and runs/.")] = Path("."),

@@ -1,0 +1,276 @@
+r"""Model cards: a trained (and exported) model described in Markdown, every number from its files.
+
+A card has the Hugging Face layout — YAML front matter with ``license``, ``library_name``,
+``tags``, ``datasets`` and a ``model-index`` of the measured metrics — then the sections of
+Mitchell et al.: model details, intended use, factors, metrics, evaluation data, training data,
+and caveats, and for an export its graphs and their measured speed. It reads the run's
+``config.json``, ``train_log.jsonl``, ``model.safetensors`` and ``metrics.json`` (``zoo eval``),
+and the export's ``manifest.json`` and ``bench.json`` (``zoo bench``); it types no number.
+
+References:
+    | Model Cards for Model Reporting (Mitchell et al., 2019)
+    | https://arxiv.org/abs/1810.03993
+"""
+
+__all__ = ["model_card", "write_model_card"]
+
+import json
+import math
+import struct
+from pathlib import Path
+from typing import Any
+
+from zoo.checkpoint import MODEL, load_config
+from zoo.errors import InputError
+from zoo.evaluate import METRICS
+from zoo.files import partial_path
+from zoo.runtime import MANIFEST, check_manifest
+from zoo.train import LOG
+
+README = "README.md"
+r"""The card's name in an export folder, which makes the folder a model repository."""
+
+BENCH = "bench.json"
+
+_FAMILY_TEXT = {
+    "fixed-gaussian": "one Gaussian, with a uniform background if fitted with one, for every "
+    "condition: the current practice the learned families are compared with",
+    "gaussian": "a Gaussian whose mean and LDL covariance a network predicts from the condition",
+    "gmm": "a Gaussian mixture density network with LDL covariances, softmax weights and an "
+    "optional uniform background over the residual bounds",
+    "discretized": "a categorical distribution over a grid of bins on the residual bounds, its "
+    "logits from a sub-pixel convolutional decoder",
+    "flow": "a conditional normalising flow (RealNVP affine or rational-quadratic spline "
+    "couplings; stacked monotone splines at K = 1)",
+}
+
+
+def _read_json(path: Path) -> dict[str, Any] | None:
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        return None
+    except (OSError, ValueError) as error:
+        raise InputError(f"cannot read {path}: {error}") from None
+
+
+def _parameters(path: Path) -> int:
+    r"""The number of weights in a safetensors file, from its JSON header alone."""
+    with open(path, "rb") as file:
+        (length,) = struct.unpack("<Q", file.read(8))
+        header = json.loads(file.read(length))
+    return sum(math.prod(t["shape"]) for name, t in header.items() if name != "__metadata__")
+
+
+def _log(run: Path) -> list[dict[str, Any]]:
+    try:
+        return [json.loads(line) for line in (run / LOG).read_text().splitlines() if line]
+    except FileNotFoundError:
+        return []
+
+
+def _metric(value: float | None, se: float | None = None, digits: int = 4) -> str:
+    if value is None:
+        return "not measured"
+    text = f"{value:.{digits}f}"
+    return text + (f" ± {se:.{digits}f}" if se is not None else "")
+
+
+def _model_index(model_id: str, dataset: str, metrics: dict[str, Any] | None) -> list[str]:
+    lines = ["model-index:", f"- name: {model_id}", "  results:"]
+    lines += [
+        "  - task: {type: conditional-density-estimation, name: Conditional density estimation}",
+        f"    dataset: {{type: {dataset.split('@')[0]}, name: {dataset}, split: "
+        f"{metrics['split'] if metrics else 'test'}}}",
+        "    metrics:",
+    ]
+    if metrics is None:
+        return lines[:-1]
+    nll = metrics["nll"]
+    values = [("nll", nll["nll_finite"], "NLL (nats)")]
+    if nll.get("gap") is not None:
+        values.append(("nll_gap", nll["gap"], "NLL minus the true density's NLL (nats)"))
+    if metrics.get("hellinger"):
+        values.append(("hellinger", metrics["hellinger"]["mean"], "Hellinger distance"))
+    lines += [
+        f"    - {{type: {kind}, value: {value:.6g}, name: {json.dumps(name)}}}"
+        for kind, value, name in values
+    ]
+    return lines
+
+
+def model_card(run: Path, export: Path | None = None) -> str:
+    r"""The Markdown model card of a run folder, and of its export folder if given.
+
+    Arguments:
+        run: A folder written by ``zoo train``, scored by ``zoo eval`` for its metrics.
+        export: The run's export folder, for its graphs and ``zoo bench`` speed.
+
+    Raises:
+        InputError: ``run`` is not a trained run, or ``export`` is not this run's export.
+    """
+    run = Path(run)
+    config = load_config(run)
+    model_id, family = config["model_id"], config["family"]
+    dataset = config["dataset"]["identifier"]
+    metrics = _read_json(run / METRICS)
+    log = _log(run)
+    trained = [row for row in log if "val_nll" in row]
+    manifest = bench = None
+    if export is not None:
+        export = Path(export)
+        manifest = _read_json(export / MANIFEST)
+        if manifest is None:
+            raise InputError(f"{export} is not an export folder (no {MANIFEST})")
+        check_manifest(manifest, str(export / MANIFEST))
+        if manifest["model_id"] != model_id:
+            raise InputError(f"{export} holds {manifest['model_id']}, not {model_id}")
+        bench = _read_json(export / BENCH)
+
+    spec, training = config["spec"], config["training"]
+    shape = "×".join(map(str, spec["condition_shape"]))
+    bounds = ", ".join(
+        f"[{lo:g}, {hi:g}]" for lo, hi in zip(spec["lower"], spec["upper"], strict=True)
+    )
+    name, version = dataset.split("@")
+    lines = [
+        "---",
+        "license: mit",
+        "library_name: aleatoric-zoo",
+        f"tags: [aleatoric-uncertainty, conditional-density-estimation, {family}"
+        + (", onnx]" if manifest else "]"),
+        f"datasets: [{dataset}]",
+        *_model_index(model_id, dataset, metrics),
+        "---",
+        "",
+        f"# {model_id}",
+        "",
+        f"A learned conditional density p(ε | x) of {spec['K']}-dimensional residuals given "
+        f"{shape} conditions: {_FAMILY_TEXT.get(family, family)}.",
+        "",
+        "## Model details",
+        "",
+        f"- Family: `{family}`; hyper-parameters: "
+        + ", ".join(f"{k} = {v}" for k, v in config["hyperparameters"].items()),
+        f"- Weights: {_parameters(run / MODEL):,} in `{MODEL}` (safetensors)",
+        f"- Training: AdamW, peak rate {training['learning_rate']:g}, batch "
+        f"{training['batch_size']}, weight decay {training['weight_decay']:g}, at most "
+        f"{training['max_epochs']} epochs, seed {config['seed']}, aleatoric-zoo "
+        f"{config['code_version']}",
+    ]
+    if trained:
+        best = min(trained, key=lambda row: row["val_nll"])
+        lines.append(
+            f"- Trained {trained[-1]['epoch']} epochs in {trained[-1]['seconds'] / 60:.1f} "
+            f"minutes; best validation NLL {best['val_nll']:.4f} nats at epoch {best['epoch']}"
+        )
+    lines += [
+        "",
+        "## Intended use",
+        "",
+        f"The likelihood of residuals of the system `{name}` models, inside an estimator: "
+        "particle-filter weights, a per-frame fix, a GMM-aware Kalman filter. Out of scope: "
+        f"conditions unlike the training data's, and residuals outside the bounds {bounds} "
+        "(a bounded family gives them zero density; the others extrapolate untested).",
+        "",
+        "## Factors",
+        "",
+        "The density depends on the condition only. Where the dataset labels its rows (TRN "
+        "match class and terrain), its card gives their mix; this card reports the whole "
+        "test split.",
+        "",
+        "## Metrics",
+        "",
+    ]
+    if metrics is None:
+        lines.append(f"Not measured: run `zoo eval {run}` for `{METRICS}`.")
+    else:
+        nll = metrics["nll"]
+        lines += [
+            f"On the {metrics['split']} split of {dataset}, {nll['rows']:,} rows:",
+            "",
+            "| metric | value |",
+            "| --- | ---: |",
+            f"| NLL (nats) | {_metric(nll['nll_finite'], nll['nll_finite_se'])} |",
+        ]
+        if nll["out_of_bounds_fraction"] > 0:
+            lines.append(f"| rows outside the bounds | {nll['out_of_bounds_fraction']:.4%} |")
+        if nll.get("gap") is not None:
+            lines.append(f"| NLL − true NLL (paired) | {_metric(nll['gap'], nll['gap_se'])} |")
+        if metrics.get("hellinger"):
+            hellinger = metrics["hellinger"]
+            lines.append(
+                f"| Hellinger to the truth | {_metric(hellinger['mean'], hellinger['se'])} |"
+            )
+        if metrics.get("marginal_hellinger"):
+            marginal = metrics["marginal_hellinger"]
+            lines.append(
+                f"| marginal Hellinger (floor of the rows' own noise) | "
+                f"{_metric(marginal['value'])} ({_metric(marginal['floor'])}) |"
+            )
+    lines += [
+        "",
+        "## Evaluation and training data",
+        "",
+        f"`{dataset}`: trained on its train split, early-stopped on its validation split, "
+        f"scored on its test split; its datasheet is `cards/datasets/{name}-{version}.md` "
+        f"(recipe hash `{config['dataset']['recipe_hash'][:16]}…`).",
+        "",
+        "## Caveats",
+        "",
+        "Synthetic data: the density is as good as the simulator is like the user's system. "
+        "The standard errors are those of the test rows, not of the training's randomness "
+        "(one seed). The calibration error of `zoo eval` is left out of this card: on sharp "
+        "densities its grid cannot resolve the peaks.",
+    ]
+    if manifest is not None:
+        lines += ["", "## Export", "", f"ONNX opset {manifest['opset']}, `zoo.runtime`:", ""]
+        lines += ["| graph | sha256 | parity |", "| --- | --- | --- |"]
+        for entry in manifest["graphs"].values():
+            parity = "reproduces torch" if entry.get("parity", {}).get("ok") else "unchecked"
+            lines.append(f"| `{entry['file']}` | `{entry['sha256'][:16]}…` | {parity} |")
+        if bench is not None:
+            lines += [
+                "",
+                f"`zoo bench` on {bench['machine']['cpu']}, {bench['threads']} thread, "
+                f"onnxruntime {bench['onnxruntime']}:",
+                "",
+            ]
+            lines += [
+                "| graph | batch 1 median µs | batch 1,024 rows/s |",
+                "| --- | ---: | ---: |",
+            ]
+            for row in bench["graphs"]:
+                latency = row["batch1"]["onnxruntime"]["median_us"]
+                rate = row.get("batch1024", {}).get("onnxruntime_rows_per_s")
+                lines.append(
+                    f"| `{row['graph']}` | {latency:.1f} | "
+                    + (f"{rate:,.0f} |" if rate is not None else "|")
+                )
+    return "\n".join(lines) + "\n"
+
+
+def write_model_card(run: Path, export: Path | None = None, out: Path | None = None) -> list[Path]:
+    r"""Writes a run's card to ``out`` (default ``cards/models/<model-id>.md``) and, with an
+    export, as its ``README.md``; each through a temporary file and an atomic rename.
+
+    Returns:
+        The files written.
+
+    Raises:
+        InputError: As :func:`model_card`, or a file cannot be written.
+    """
+    card = model_card(run, export)
+    model_id = load_config(Path(run))["model_id"]
+    paths = [Path(out) if out is not None else Path("cards") / "models" / f"{model_id}.md"]
+    if export is not None:
+        paths.append(Path(export) / README)
+    for path in paths:
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            partial = partial_path(path)
+            partial.write_text(card)
+            partial.replace(path)
+        except OSError as error:
+            raise InputError(f"cannot write {path}: {error.strerror}") from None
+    return paths

@@ -1,0 +1,84 @@
+r"""``zoo models``: the exported models under a folder, a line each, from their own files.
+
+Each export folder's ``manifest.json`` gives the model, family, data and shapes; its
+``README.md`` (the model card of ``zoo card --export``) the measured test NLL; its
+``bench.json`` (``zoo bench``) the batch-1 latency of ``log_prob``. Folders without a card or a
+bench leave those columns empty.
+"""
+
+__all__ = ["catalogue", "catalogue_table"]
+
+import json
+import re
+from pathlib import Path
+from typing import Any
+
+from zoo.errors import InputError
+from zoo.runtime import MANIFEST, check_manifest
+
+# The NLL entry of a card's model-index, as zoo.card writes it.
+_NLL = re.compile(r"\{type: nll, value: ([^,]+),")
+
+
+def _entry(folder: Path) -> dict[str, Any] | None:
+    try:
+        manifest = json.loads((folder / MANIFEST).read_text())
+        check_manifest(manifest)
+    except (OSError, ValueError, InputError):
+        return None
+    row = {
+        "folder": str(folder),
+        "model_id": manifest["model_id"],
+        "family": manifest["family"],
+        "dataset": manifest.get("dataset", {}).get("identifier"),
+        "K": manifest["K"],
+        "condition_shape": manifest["condition_shape"],
+        "nll": None,
+        "log_prob_us": None,
+    }
+    try:
+        found = _NLL.search((folder / "README.md").read_text())
+        row["nll"] = float(found.group(1)) if found else None
+    except OSError:
+        pass
+    try:
+        bench = json.loads((folder / "bench.json").read_text())
+        graph = next(g for g in bench["graphs"] if g["graph"] == "log_prob")
+        row["log_prob_us"] = graph["batch1"]["onnxruntime"]["median_us"]
+    except (OSError, ValueError, KeyError, StopIteration):
+        pass
+    return row
+
+
+def catalogue(root: Path) -> list[dict[str, Any]]:
+    r"""The export folders directly under ``root`` (or ``root`` itself), sorted by model id.
+
+    Raises:
+        InputError: ``root`` is not a folder.
+    """
+    root = Path(root)
+    if not root.is_dir():
+        raise InputError(f"{root} is not a folder")
+    folders = [root] if (root / MANIFEST).exists() else sorted(root.iterdir())
+    rows = [row for folder in folders if folder.is_dir() and (row := _entry(folder))]
+    return sorted(rows, key=lambda row: row["model_id"])
+
+
+def catalogue_table(rows: list[dict[str, Any]], root: Path) -> Any:
+    r"""A :class:`rich.table.Table` of :func:`catalogue`'s rows."""
+    from rich.table import Table
+
+    table = Table(title=f"{len(rows)} exported models under {root}")
+    for column in ("model", "family", "dataset", "K", "condition", "test NLL", "log_prob µs"):
+        table.add_column(column, justify="right" if column in ("K", "test NLL") else "left")
+    for row in rows:
+        table.add_row(
+            row["model_id"],
+            row["family"],
+            row["dataset"] or "",
+            str(row["K"]),
+            "×".join(map(str, row["condition_shape"])),
+            f"{row['nll']:.4f}" if row["nll"] is not None else "",
+            f"{row['log_prob_us']:.1f}" if row["log_prob_us"] is not None else "",
+        )
+    return table
