@@ -12,10 +12,13 @@ from zoo.card import README, model_card, write_model_card
 from zoo.catalogue import catalogue
 from zoo.checkpoint import load_model
 from zoo.cli import run
+from zoo.data import build_dataset
+from zoo.data.recipe import parse_recipe
 from zoo.errors import InputError
 from zoo.evaluate import evaluate_run
 from zoo.files import write_json
 from zoo.runtime import DensityModel
+from zoo.train import train
 
 
 @pytest.fixture(scope="module")
@@ -104,3 +107,28 @@ def test_zoo_models_lists_exports_with_their_card_and_bench(scored, built, tmp_p
     assert run(["models", str(tmp_path)]) == 0
     assert "2 exported models" in capsys.readouterr().out
     assert run(["models", str(tmp_path / "absent")]) == 2
+
+
+def test_a_trn_card_breaks_the_nll_down_by_match_class_and_terrain(tmp_path):
+    recipe = {
+        "name": "card-surfaces",
+        "version": "1.0.0",
+        "source": "trn-surface",
+        "seed": 3,
+        "K": 2,
+        "shard_rows": 200,
+        "splits": {"train": 200, "val": 100, "test": 200},
+        "simulator": {},
+    }
+    data = build_dataset(parse_recipe(recipe), root=tmp_path / "data", progress=False).folder
+    run_folder = tmp_path / "run"
+    train(data, "fixed-gaussian", out=run_folder, hyperparameters={"background": True},
+          progress=False)  # fmt: skip
+    metrics = evaluate_run(run_folder, plots=False)
+    factors = metrics["factors"]
+    assert set(factors) == {"match_class", "terrain"}
+    assert sum(row["rows"] for row in factors["match_class"].values()) == 200
+    card = model_card(run_folder)
+    inliers = factors["match_class"]["inlier"]
+    row = f"| inlier | {inliers['rows']:,} | {inliers['nll_finite']:.4f} ± "
+    assert "| match_class | rows | NLL |" in card and row in card

@@ -15,6 +15,7 @@ from zoo.metrics import (
     grid_log_prob,
     hellinger,
     marginal_hellinger,
+    nll_by_label,
     nll_summary,
 )
 from zoo.plots import plot_calibration, plot_densities
@@ -360,3 +361,18 @@ def test_density_figures_stop_at_two_dimensions(tmp_path):
     sim, draw = _simulator(3, 5)
     with pytest.raises(ValueError, match="K = 3"):
         plot_densities(_model(sim), draw.condition, _bounds(3), tmp_path / "x.png")
+
+
+def test_nll_by_label_splits_the_rows_of_each_value():
+    rng = np.random.default_rng(0)
+    log_prob = rng.normal(size=300)
+    kind = rng.integers(0, 2, 300)  # value 2 ("never") has no rows
+    summary = nll_by_label(log_prob, {"kind": kind}, {"kind": ["a", "b", "never"]})
+    assert list(summary["kind"]) == ["a", "b"]
+    a, b = summary["kind"]["a"], summary["kind"]["b"]
+    assert a["rows"] + b["rows"] == 300
+    np.testing.assert_allclose(a["nll"], -log_prob[kind == 0].mean())
+    overall = (a["rows"] * a["nll"] + b["rows"] * b["nll"]) / 300
+    np.testing.assert_allclose(overall, -log_prob.mean())
+    with pytest.raises(ValueError, match=r"label 'kind' must have shape \(300,\)"):
+        nll_by_label(log_prob, {"kind": kind[:10]}, {"kind": ["a", "b"]})

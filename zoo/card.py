@@ -99,6 +99,25 @@ def _model_index(model_id: str, dataset: str, metrics: dict[str, Any] | None) ->
     return lines
 
 
+def _factors(metrics: dict[str, Any] | None) -> list[str]:
+    r"""The NLL by each label's value, where the test rows are labelled."""
+    factors = (metrics or {}).get("factors")
+    if not factors:
+        return [
+            "The density depends on the condition only; the test rows carry no labels to break "
+            "its results down by."
+        ]
+    lines = ["The NLL (nats) of the test rows of each label's value:", ""]
+    for label, values in factors.items():
+        lines += [f"| {label} | rows | NLL |", "| --- | ---: | ---: |"]
+        lines += [
+            f"| {name} | {row['rows']:,} | {_metric(row['nll_finite'], row['nll_finite_se'])} |"
+            for name, row in values.items()
+        ]
+        lines.append("")
+    return lines[:-1]
+
+
 def model_card(run: Path, export: Path | None = None) -> str:
     r"""The Markdown model card of a run folder, and of its export folder if given.
 
@@ -175,9 +194,7 @@ def model_card(run: Path, export: Path | None = None) -> str:
         "",
         "## Factors",
         "",
-        "The density depends on the condition only. Where the dataset labels its rows (TRN "
-        "match class and terrain), its card gives their mix; this card reports the whole "
-        "test split.",
+        *_factors(metrics),
         "",
         "## Metrics",
         "",

@@ -93,7 +93,8 @@ def evaluate_run(
             f"{dataset.identifier} has K = {dataset.K} and conditions {dataset.condition_shape}, "
             f"but {run} models K = {model.K} and conditions {model.spec.condition_shape}"
         )
-    arrays = dataset.split(split).load(truth=dataset.has_truth)
+    names = dataset.label_names
+    arrays = dataset.split(split).load(truth=dataset.has_truth, labels=bool(names))
     truth = {key: arrays[key] for key in TRUTH_KEYS} if dataset.has_truth else None
     log_prob, grid_fn = numpy_log_prob(model), numpy_grid_log_prob(model)
     metrics = evaluate(
@@ -103,6 +104,8 @@ def evaluate_run(
         dataset.bounds,
         truth=truth,
         grid_fn=grid_fn,
+        labels={label: arrays[label] for label in names},
+        label_names=names,
     )
     metrics = {
         "model_id": config["model_id"],

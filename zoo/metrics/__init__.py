@@ -12,6 +12,7 @@ __all__ = [
     "grid_true_log_prob",
     "hellinger",
     "marginal_hellinger",
+    "nll_by_label",
     "nll_summary",
 ]
 
@@ -28,4 +29,4 @@ from zoo.metrics.grid import (
 )
 from zoo.metrics.hellinger import hellinger
 from zoo.metrics.marginal import marginal_hellinger
-from zoo.metrics.nll import nll_summary
+from zoo.metrics.nll import nll_by_label, nll_summary

@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 
 from zoo.metrics.grid import _DEFAULTS, MAX_ROWS, Grid, GridLogProbFn, LogProbFn, _blocks, _call
-from zoo.metrics.nll import nll_summary
+from zoo.metrics.nll import nll_by_label, nll_summary
 from zoo.metrics.sweep import _check_rows, _grid_pass, _on_grid, _rows
 
 
@@ -28,6 +28,8 @@ def evaluate(
     edges: Sequence[float] | None = None,
     max_rows: int = MAX_ROWS,
     grid_fn: GridLogProbFn | None = None,
+    labels: Mapping[str, np.ndarray] | None = None,
+    label_names: Mapping[str, Sequence[str]] | None = None,
 ) -> dict[str, Any]:
     r"""Evaluates a conditional density on test rows: every metric, as plain JSON values.
 
@@ -64,12 +66,15 @@ def evaluate(
         edges: The calibration bucket edges, from 0 to 1.
         max_rows: The largest number of rows per call of :py:`log_prob_fn`.
         grid_fn: The same density on shared residuals, used for the grid when given.
+        labels: Per-row labels (such as a TRN row's match class and terrain), each
+            :math:`(N,)` indices into ``label_names``; their NLL is reported by value.
+        label_names: The names of each label's values.
 
     Returns:
         A dictionary with :py:`K`, :py:`rows`, :py:`bounds` (:py:`lower`, :py:`upper`),
         :py:`nll` (:func:`nll_summary`), :py:`hellinger` (:func:`conditional_hellinger`),
-        :py:`marginal_hellinger` (:func:`marginal_hellinger`) and :py:`calibration`
-        (:func:`calibration`).
+        :py:`marginal_hellinger` (:func:`marginal_hellinger`), :py:`calibration`
+        (:func:`calibration`) and, with labels, :py:`factors` (:func:`nll_by_label`).
     """
 
     condition, residual = _check_rows(condition, residual, bounds)
@@ -112,6 +117,8 @@ def evaluate(
         "nll": nll,
         **parts,
     }
+    if labels:
+        result["factors"] = nll_by_label(log_prob, labels, label_names or {})
 
     return _plain(result)
 

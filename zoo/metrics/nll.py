@@ -1,10 +1,12 @@
 r"""Negative log-likelihoods with their standard errors."""
 
 __all__ = [
+    "nll_by_label",
     "nll_summary",
 ]
 
 import math
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 
@@ -62,6 +64,36 @@ def nll_summary(
         summary.update(_mean_se("gap", nll_finite + true[finite]))
 
     return summary
+
+
+def nll_by_label(
+    model_log_prob: np.ndarray,
+    labels: Mapping[str, np.ndarray],
+    names: Mapping[str, Sequence[str]],
+) -> dict[str, dict[str, dict[str, float | int]]]:
+    r"""The NLL summary (:func:`nll_summary`) of the rows of each value of each label: the
+    factors of a model card, such as the TRN match class and terrain.
+
+    Arguments:
+        model_log_prob: The model's log-density of every row's residual :math:`(N,)`.
+        labels: Per label, the index of every row's value :math:`(N,)`.
+        names: Per label, the names of its values, in index order.
+
+    Returns:
+        Per label and value name, the summary of its rows (values without rows left out).
+    """
+    model = _log_probs(model_log_prob, "model_log_prob")
+    factors: dict[str, dict[str, dict[str, float | int]]] = {}
+    for label, index in labels.items():
+        index = np.asarray(index)
+        if index.shape != model.shape:
+            raise ValueError(f"label {label!r} must have shape {model.shape}, got {index.shape}")
+        factors[label] = {
+            name: nll_summary(model[index == value])
+            for value, name in enumerate(names[label])
+            if (index == value).any()
+        }
+    return factors
 
 
 def _log_probs(x: np.ndarray, name: str) -> np.ndarray:
