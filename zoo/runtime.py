@@ -135,8 +135,9 @@ class DensityModel:
     r"""An exported conditional density :math:`p(\epsilon \mid x)`, run by onnxruntime.
 
     The interface of the torch model: :meth:`log_prob`, :meth:`grid_log_prob`,
-    :meth:`set_log_prob`, :meth:`sample`, and :meth:`params` (Gaussian families) or
-    :meth:`bin_probs` (discretized). Inputs are raw, un-normalised conditions
+    :meth:`set_log_prob` (or :meth:`encode` once, then :meth:`encoded_set_log_prob`),
+    :meth:`sample`, and :meth:`params` (Gaussian families) or :meth:`bin_probs`
+    (discretized). Inputs are raw, un-normalised conditions
     :math:`(B, *C)` and residuals :math:`(B, K)`; anything convertible to float32 arrays is
     accepted.
 
@@ -248,13 +249,16 @@ class DensityModel:
             raise InputError(f"{rows} conditions but {len(eps)} residuals")
         return eps
 
-    def _run(self, graph: str, feed: dict[str, np.ndarray]) -> list[np.ndarray]:
+    def _session(self, graph: str) -> ort.InferenceSession:
         session = self.sessions.get(graph)
         if session is None:
             raise InputError(
                 f"the {self.family} family has no {graph}; graphs: {', '.join(self.graphs)}"
             )
-        return session.run(self._outputs[graph], feed)
+        return session
+
+    def _run(self, graph: str, feed: dict[str, np.ndarray]) -> list[np.ndarray]:
+        return self._session(graph).run(self._outputs[graph], feed)
 
     # The interface.
 
@@ -289,9 +293,8 @@ class DensityModel:
         r""":meth:`set_log_prob` from the features of :meth:`encode` :math:`(B, F)` and each
         condition's own residuals :math:`(B, G, K)`; returns :math:`(B, G)`."""
         graph = "encoded_set_log_prob"
-        if graph not in self.sessions:
-            self._run(graph, {})  # the error that names the graphs this export has
-        width = self.manifest["graphs"][graph]["inputs"][0]["shape"][1]
+        # The width of the features its input takes.
+        width = self._session(graph).get_inputs()[0].shape[1]
         features = self._array(features, "features", (width,))
         eps = self._residual_sets(eps, len(features))
         return self._run(graph, {"features": features, "residual": eps})[0]

@@ -106,11 +106,11 @@ def probe_inputs(
     r"""Inputs of a graph for ``batch`` evaluations; with ``out_of_bounds``, residuals beyond
     the bounds and, unless ``far`` is False, conditions far from the data.
 
-    ``log_prob``, ``params`` and ``bin_probs`` take ``batch`` rows; ``grid_log_prob`` takes
-    a grid of ``batch / 10`` residuals under 10 conditions (one residual and one condition
-    for a batch under 100), and ``set_log_prob`` as many, each condition its own (and
-    ``encoded_set_log_prob`` the features of those conditions); ``sample`` draws 4 samples for each of ``batch / 4`` conditions
-    (one for a batch under 8).
+    ``log_prob``, ``params``, ``bin_probs`` and ``encode`` take ``batch`` rows;
+    ``grid_log_prob`` takes a grid of ``batch / 10`` residuals under 10 conditions (one
+    residual and one condition for a batch under 100), and ``set_log_prob`` as many, each
+    condition its own (``encoded_set_log_prob`` the features of those conditions); ``sample``
+    draws 4 samples for each of ``batch / 4`` conditions (one for a batch under 8).
     """
     generator = torch.Generator().manual_seed(seed + out_of_bounds)
     far = out_of_bounds if far is None else far
