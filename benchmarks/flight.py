@@ -93,7 +93,7 @@ def fly_seeds(recipe, seeds, models, settings, console, figures=None) -> list[di
     results = []
     for seed in seeds:
         flight = Flight.from_recipe(dataclasses.replace(recipe, seed=seed))
-        search = FixSearch(radius=flight.config.surface_size // 2)
+        search = FixSearch.for_matcher(flight.config)
         runs = {}
         for name, model in models.items():
             started = time.perf_counter()

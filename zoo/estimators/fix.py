@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from zoo.estimators.likelihood import FrameLikelihood
+from zoo.trn import TRNConfig
 
 
 @dataclass(frozen=True)
@@ -41,6 +42,12 @@ class FixSearch:
     step: float = 2.0
     refinements: int = 5
     fine_points: int = 9
+
+    @classmethod
+    def for_matcher(cls, config: TRNConfig) -> "FixSearch":
+        r"""The search over a matcher's search range: beyond half its placements per axis no
+        placement of the template is the landmark's."""
+        return cls(radius=float(config.surface_size // 2))
 
     def __post_init__(self) -> None:
         if not (self.radius > 0 and self.step > 0 and self.step <= self.radius):

@@ -262,7 +262,9 @@ def summarise(
     }
 
 
-def _load_models(folders: Sequence[Path], condition_shape: tuple[int, ...]) -> dict[str, Any]:
+def _load_models(
+    folders: Sequence[Path], condition_shape: tuple[int, ...]
+) -> dict[str, DensityModel]:
     r"""The models by name (their model ids), each checked against the flight's surfaces."""
     if not folders:
         raise InputError("give at least one --model export folder")
@@ -310,8 +312,7 @@ def fly(
     flight_recipe = load_flight_recipe(Path(recipe))
     matcher = flight_recipe.camera.matcher
     loaded = _load_models(models, (matcher.condition_size,) * 2)
-    # Beyond half the search range no placement of the template is the landmark's.
-    search = FixSearch(radius=matcher.surface_size // 2) if search is None else search
+    search = FixSearch.for_matcher(matcher) if search is None else search
     out = Path("runs") / f"fly.{flight_recipe.name}" if out is None else Path(out)
     try:
         out.mkdir(parents=True, exist_ok=True)
