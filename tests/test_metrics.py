@@ -39,6 +39,19 @@ def _model(sim, scale=1.0, shift=0.0):
     return log_prob
 
 
+def _sampler(sim, scale=1.0, shift=0.0):
+    """Exact draws of the density of :func:`_model`: n per condition."""
+
+    def sample(x, n, rng):
+        truth = sim.params_at(x[:, 0]).truth()
+        truth["scale"] = truth["scale"] * scale
+        truth["loc"] = truth["loc"] + shift
+        repeated = {key: np.repeat(value[:, None], n, axis=1) for key, value in truth.items()}
+        return MMSGED.from_truth(repeated).sample(rng)
+
+    return sample
+
+
 def _bounds(K):
     return np.full(K, -4.0), np.full(K, 4.0)
 
@@ -162,13 +175,11 @@ def test_a_model_without_mass_on_the_grid_is_at_distance_one():
 
 
 def test_calibration_of_the_truth_is_diagonal_and_overconfidence_is_not():
-    # At K = 1 the default grid is cheap; at K = 2, 64 evaluation bins per 16 calibration bins
-    # give the same picture, while 32 per 16 already lift the truth's ECE above its floor.
     sim, draw = _simulator(1, 1500)
     args = (draw.condition, draw.residual, _bounds(1))
 
-    truth = calibration(_model(sim), *args)
-    sharp = calibration(_model(sim, scale=0.5), *args)
+    truth = calibration(_sampler(sim), *args)
+    sharp = calibration(_sampler(sim, scale=0.5), *args)
 
     assert truth["rows"] + truth["rows_outside_bounds"] == 1500 and truth["bins"] == [32]
     assert sum(truth["hits"]) == truth["rows"]
@@ -182,13 +193,34 @@ def test_calibration_of_the_truth_is_diagonal_and_overconfidence_is_not():
     assert np.allclose(observed[probable], predicted[probable], rtol=0.3)
 
 
+def test_calibration_of_a_sharp_density_does_not_depend_on_its_peak_width():
+    # Peaks of 0.01 on bins of 0.5, which a midpoint rule on any practical grid misses.
+    rng = np.random.default_rng(3)
+    condition = rng.uniform(-3, 3, (3000, 1))
+    residual = condition + 0.01 * rng.standard_normal((3000, 1))
+
+    def sample(x, n, rng, shift=0.0):
+        return x[:, None, :] + shift + 0.01 * rng.standard_normal((len(x), n, 1))
+
+    right = calibration(sample, condition, residual, _bounds(1), calibration_bins=16)
+    # half of each peak's mass put in the neighbouring bin: the floor stays, the ECE does not
+    off = calibration(
+        lambda x, n, rng: sample(x, n, rng, shift=0.25), condition, residual, _bounds(1), 16
+    )
+
+    assert right["ece"] < 2 * right["ece_floor"] + 0.01 and right["ece"] < 0.03
+    assert off["ece"] > 0.2 and off["ece_floor"] < 0.03
+    with pytest.raises(ValueError, match="sample_fn must return shape"):
+        calibration(lambda x, n, rng: x, condition, residual, _bounds(1))
+
+
 def test_marginal_hellinger_of_the_truth_is_small_and_shrinks_with_rows():
     sim, draw = _simulator(1, 4000)
-    args = (_model(sim), draw.condition, draw.residual, _bounds(1), 256, 32)
+    args = (_sampler(sim), draw.condition, draw.residual, _bounds(1), 32)
 
     few = marginal_hellinger(*args, rows=200)
     many = marginal_hellinger(*args, rows=4000)
-    wrong = marginal_hellinger(_model(sim, shift=0.3), *args[1:], rows=4000)
+    wrong = marginal_hellinger(_sampler(sim, shift=0.3), *args[1:], rows=4000)
 
     assert few["rows"] <= 200 and many["rows"] > 3900 and many["bins"] == [32]
     assert many["value"] < few["value"] and many["floor"] < few["floor"]
@@ -232,6 +264,8 @@ def test_evaluate_is_plain_json_with_every_metric(K, bins, coarse):
         calibration_bins=coarse,
         hellinger_rows=40,
         calibration_rows=200,
+        sample_fn=_sampler(sim, scale=0.9),
+        samples=500,
     )
 
     json.dumps(result, allow_nan=False)
@@ -260,7 +294,12 @@ def test_evaluate_without_truth_and_with_rows_out_of_bounds():
         inside = np.all(np.abs(eps) <= 1, axis=1)
         return np.where(inside, true(x, eps), -np.inf)
 
-    result = evaluate(bounded, draw.condition, draw.residual, _bounds(2), bins=32)
+    def bounded_sample(x, n, rng):
+        return np.clip(_sampler(sim)(x, n, rng), -1, 1)
+
+    result = evaluate(
+        bounded, draw.condition, draw.residual, _bounds(2), bins=32, sample_fn=bounded_sample
+    )
 
     json.dumps(result, allow_nan=False)
     outside = np.any(np.abs(draw.residual) > 1, axis=1).mean()
@@ -272,7 +311,14 @@ def test_evaluate_without_truth_and_with_rows_out_of_bounds():
 
 def test_evaluate_in_six_dimensions_has_no_grid_metrics():
     sim, draw = _simulator(6, 50)
-    result = evaluate(_model(sim), draw.condition, draw.residual, _bounds(6), truth=draw.truth)
+    result = evaluate(
+        _model(sim),
+        draw.condition,
+        draw.residual,
+        _bounds(6),
+        truth=draw.truth,
+        sample_fn=_sampler(sim),
+    )
 
     json.dumps(result, allow_nan=False)
     assert result["hellinger"] is None and result["calibration"] is None
@@ -345,8 +391,7 @@ def test_metrics_import_neither_torch_nor_matplotlib():
 def test_figures_are_written(tmp_path, K):
     sim, draw = _simulator(K, 300)
     model = _model(sim, scale=0.8)
-    bins = (64, 8) if K == 1 else (32, 8)
-    result = calibration(model, draw.condition, draw.residual, _bounds(K), *bins)
+    result = calibration(_sampler(sim, scale=0.8), draw.condition, draw.residual, _bounds(K), 8)
 
     plot_calibration(result, tmp_path / "calibration.png")
     plot_densities(model, draw.condition, _bounds(K), tmp_path / "densities.png", draw.truth)

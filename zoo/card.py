@@ -225,6 +225,13 @@ def model_card(run: Path, export: Path | None = None) -> str:
                 f"| marginal Hellinger (floor of the rows' own noise) | "
                 f"{_metric(marginal['value'])} ({_metric(marginal['floor'])}) |"
             )
+        if metrics.get("calibration"):
+            calibration = metrics["calibration"]
+            bins = "×".join(map(str, calibration["bins"]))
+            lines.append(
+                f"| calibration error on {bins} bins (floor of a model that is right) | "
+                f"{_metric(calibration['ece'])} ({_metric(calibration['ece_floor'])}) |"
+            )
     lines += [
         "",
         "## Evaluation and training data",
@@ -237,8 +244,8 @@ def model_card(run: Path, export: Path | None = None) -> str:
         "",
         "Synthetic data: the density is as good as the simulator is like the user's system. "
         "The standard errors are those of the test rows, not of the training's randomness "
-        "(one seed). The calibration error of `zoo eval` is left out of this card: on sharp "
-        "densities its grid cannot resolve the peaks.",
+        "(one seed). The calibration and the marginal Hellinger distance take each row's bin "
+        "probabilities from the model's own samples.",
     ]
     if manifest is not None:
         lines += ["", "## Export", "", f"ONNX opset {manifest['opset']}, `zoo.runtime`:", ""]

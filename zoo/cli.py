@@ -263,6 +263,48 @@ def models_command(
     console.print(catalogue_table(catalogue(root), root))
 
 
+@app.command("reproduce")
+def reproduce_command(
+    table: Annotated[str, typer.Argument(help="table1 (simulation) or table2 (TRN).")],
+    column: Annotated[
+        list[str] | None, typer.Option(help="A column (dataset) to run; repeat for more.")
+    ] = None,
+    family: Annotated[
+        list[str] | None, typer.Option(help="A row (name or family) to run; repeat for more.")
+    ] = None,
+    root: Annotated[Path, typer.Option(help="Folder of the cells.")] = Path("runs/reproduce"),
+    workers: Annotated[int, typer.Option(help="Cells trained at once, one core each.")] = 1,
+    quick: Annotated[
+        bool, typer.Option(help="Tiny datasets, two epochs: tests the path, never a result.")
+    ] = False,
+    data_root: Annotated[Path, typer.Option(help="Folder of datasets.")] = Path("datasets"),
+) -> None:
+    r"""Reproduce the paper's Table I or II: datasets, trainings, metrics, exports, cards."""
+    from zoo.reproduce import reproduce
+
+    result = reproduce(
+        table,
+        root=root,
+        columns=column,
+        rows=family,
+        workers=workers,
+        quick=quick,
+        data_root=data_root,
+        command=" ".join(
+            [
+                "zoo reproduce",
+                table,
+                *(f"--column {name}" for name in column or []),
+                *(f"--family {name}" for name in family or []),
+                *([f"--workers {workers}"] if workers > 1 else []),
+                *(["--quick"] if quick else []),
+            ]
+        ),
+    )
+    console.print(result.markdown.read_text(), markup=False, highlight=False, soft_wrap=True)
+    console.print(f"wrote {result.markdown} and {result.json}")
+
+
 @app.command()
 def quickstart(
     out: Annotated[Path, typer.Option(help="Folder for datasets/ and runs/.")] = Path("."),

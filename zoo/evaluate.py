@@ -6,6 +6,7 @@ __all__ = [
     "metrics_table",
     "numpy_grid_log_prob",
     "numpy_log_prob",
+    "numpy_sample",
 ]
 
 from collections.abc import Callable
@@ -20,6 +21,7 @@ from zoo.data import Dataset
 from zoo.errors import InputError
 from zoo.files import write_json
 from zoo.metrics import evaluate
+from zoo.metrics.sampled import DEFAULT_SAMPLES
 from zoo.models import DensityModel
 
 if TYPE_CHECKING:
@@ -63,6 +65,20 @@ def numpy_grid_log_prob(model: DensityModel) -> Callable[[np.ndarray, np.ndarray
     return grid_log_prob
 
 
+def numpy_sample(
+    model: DensityModel,
+) -> Callable[[np.ndarray, int, np.random.Generator], np.ndarray]:
+    r"""The model's ``sample`` as a numpy function, each call seeded from the generator it is
+    given."""
+
+    @torch.no_grad()
+    def sample(condition: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+        generator = torch.Generator().manual_seed(int(rng.integers(2**63)))
+        return model.sample(_tensor(condition), n, generator).double().numpy()
+
+    return sample
+
+
 def evaluate_run(
     run: Path,
     data: str | Path | None = None,
@@ -70,6 +86,9 @@ def evaluate_run(
     json_path: Path | None = None,
     plots: bool = True,
     root: Path = Path("datasets"),
+    calibration_bins: int | None = None,
+    calibration_rows: int | None = None,
+    samples: int = DEFAULT_SAMPLES,
 ) -> dict[str, Any]:
     r"""Scores a run folder on a split and writes ``metrics.json`` (and PNGs) into it.
 
@@ -80,6 +99,9 @@ def evaluate_run(
         json_path: Another place to write the metrics to.
         plots: Write ``calibration.png`` and ``densities.png`` (K ≤ 2).
         root: Folder of datasets named by ``name@version``.
+        calibration_bins: The bins per dimension of the calibration and the marginal distance.
+        calibration_rows: The rows they score.
+        samples: The model's draws per row behind their bin probabilities.
 
     Raises:
         InputError: The run or dataset cannot be read, or they disagree in shape.
@@ -106,6 +128,10 @@ def evaluate_run(
         grid_fn=grid_fn,
         labels={label: arrays[label] for label in names},
         label_names=names,
+        sample_fn=numpy_sample(model),
+        samples=samples,
+        calibration_bins=calibration_bins,
+        calibration_rows=calibration_rows,
     )
     metrics = {
         "model_id": config["model_id"],

@@ -173,6 +173,7 @@ def train(
     resume: bool = False,
     root: Path = Path("datasets"),
     progress: bool = True,
+    model_id: str | None = None,
 ) -> TrainResult:
     r"""Trains one family on a built dataset and writes its run folder.
 
@@ -185,6 +186,7 @@ def train(
         resume: Continue the run in ``out`` from its last state, bit for bit.
         root: Folder of datasets named by ``name@version``.
         progress: Show a progress bar.
+        model_id: The run's name in cards and exports; defaults to ``<family>.<dataset name>``.
 
     Raises:
         InputError: Unknown family or option, a dataset that cannot be read, a run folder that
@@ -193,7 +195,7 @@ def train(
     """
     rank, world = _world()
     data = Dataset.open(dataset, root=root)
-    model_id = f"{family}.{data.manifest['name']}"
+    model_id = model_id or f"{family}.{data.manifest['name']}"
     folder = Path(out) if out is not None else Path("runs") / model_id
     torch.manual_seed(config.seed)
     try:

@@ -4,6 +4,7 @@ __all__ = [
     "Grid",
     "GridLogProbFn",
     "LogProbFn",
+    "SampleFn",
     "calibration",
     "conditional_hellinger",
     "default_bins",
@@ -30,3 +31,4 @@ from zoo.metrics.grid import (
 from zoo.metrics.hellinger import hellinger
 from zoo.metrics.marginal import marginal_hellinger
 from zoo.metrics.nll import nll_by_label, nll_summary
+from zoo.metrics.sampled import SampleFn

@@ -12,6 +12,7 @@ import numpy as np
 
 from zoo.metrics.grid import _DEFAULTS, MAX_ROWS, Grid, GridLogProbFn, LogProbFn, _blocks, _call
 from zoo.metrics.nll import nll_by_label, nll_summary
+from zoo.metrics.sampled import DEFAULT_SAMPLES, SampleFn, sampled_pass
 from zoo.metrics.sweep import _check_rows, _grid_pass, _on_grid, _rows
 
 
@@ -30,17 +31,21 @@ def evaluate(
     grid_fn: GridLogProbFn | None = None,
     labels: Mapping[str, np.ndarray] | None = None,
     label_names: Mapping[str, Sequence[str]] | None = None,
+    sample_fn: SampleFn | None = None,
+    samples: int = DEFAULT_SAMPLES,
 ) -> dict[str, Any]:
     r"""Evaluates a conditional density on test rows: every metric, as plain JSON values.
 
-    The NLL covers every row; the grid metrics (:func:`conditional_hellinger`,
-    :func:`marginal_hellinger` and :func:`calibration`) the first rows, in one pass over the
-    grid, and are :py:`None` for :math:`K > 3`, where a grid is not practical. Non-finite
+    The NLL covers every row. The Hellinger distance to the truth (:func:`conditional_hellinger`)
+    covers the first rows on an evaluation grid, and the metrics of bin probabilities
+    (:func:`marginal_hellinger` and :func:`calibration`, from the model's samples) the first
+    rows on a coarser grid; they are :py:`None` for :math:`K > 3`, where a grid is not
+    practical, and the latter two without a sampler. Non-finite
     numbers (an NLL made infinite by rows out of bounds, a standard error of one row) are written
     as :py:`None`, so the result is strict JSON.
 
-    The grid metrics evaluate each condition at every grid midpoint, 2000 conditions of 4096
-    midpoints at :math:`K = 2` by default. Through :py:`log_prob_fn` that is 8 million rows; a
+    The Hellinger distance evaluates each condition at every grid midpoint, 500 conditions of
+    4096 midpoints at :math:`K = 2` by default. Through :py:`log_prob_fn` that is 8 million rows; a
     family whose log-density recomputes per-condition outputs at every row (the discretized
     family decodes all its bins for each) should pass :py:`grid_fn`, which computes them once per
     condition.
@@ -57,8 +62,8 @@ def evaluate(
             stores it; without it, the metrics against the truth are :py:`None`.
         bins: The evaluation bins per dimension, by default 512, 64 and 32 for
             :math:`K = 1, 2, 3`.
-        calibration_bins: The calibration and marginal bins per dimension, dividing :py:`bins`,
-            by default 32, 16 and 8.
+        calibration_bins: The calibration and marginal bins per dimension, by default 32, 16 and
+            8.
         hellinger_rows: The conditions of the Hellinger distance to the truth, by default 500
             (100 for :math:`K = 3`).
         calibration_rows: The rows of the calibration and the marginal Hellinger distance, by
@@ -69,6 +74,8 @@ def evaluate(
         labels: Per-row labels (such as a TRN row's match class and terrain), each
             :math:`(N,)` indices into ``label_names``; their NLL is reported by value.
         label_names: The names of each label's values.
+        sample_fn: The model's sampler, for the calibration and the marginal distance.
+        samples: The draws per row behind those metrics' bin probabilities.
 
     Returns:
         A dictionary with :py:`K`, :py:`rows`, :py:`bounds` (:py:`lower`, :py:`upper`),
@@ -93,21 +100,26 @@ def evaluate(
     parts: dict[str, Any] = {"hellinger": None, "marginal_hellinger": None, "calibration": None}
     if K in _DEFAULTS:
         fine, coarse, h_rows, c_rows = _DEFAULTS[K]
-        grid = Grid.over(bounds, bins or fine)
-        n_h = 0 if truth is None else _rows(hellinger_rows, h_rows, len(residual))
-        n_c = _rows(calibration_rows, c_rows, len(residual))
-        parts = _grid_pass(
-            _on_grid(log_prob_fn, grid_fn, grid, max_rows),
-            condition,
-            residual=residual,
-            grid=grid,
-            coarse=grid.coarsen(calibration_bins or coarse),
-            truth=truth,
-            hellinger_rows=n_h,
-            calibration_rows=n_c,
-            max_rows=max_rows,
-            edges=edges,
-        )
+        if truth is not None:
+            grid = Grid.over(bounds, bins or fine)
+            parts |= _grid_pass(
+                _on_grid(log_prob_fn, grid_fn, grid, max_rows),
+                condition,
+                grid=grid,
+                truth=truth,
+                hellinger_rows=_rows(hellinger_rows, h_rows, len(residual)),
+                max_rows=max_rows,
+            )
+        if sample_fn is not None:
+            parts |= sampled_pass(
+                sample_fn,
+                condition,
+                residual,
+                Grid.over(bounds, calibration_bins or coarse),
+                _rows(calibration_rows, c_rows, len(residual)),
+                samples,
+                edges,
+            )
 
     lower, upper = (np.asarray(b, dtype=np.float64).reshape(-1) for b in bounds)
     result = {

@@ -1,9 +1,10 @@
-r"""One pass of a model over the grid of the first rows, feeding every grid metric."""
+r"""One pass of a model and the truth over the grid of the first rows, and the checks of the
+metrics' inputs."""
 
 __all__ = []
 
 import math
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import numpy as np
@@ -20,13 +21,6 @@ from zoo.metrics.grid import (
 from zoo.metrics.hellinger import hellinger
 from zoo.metrics.nll import _mean_se
 
-# Calibration buckets: [0, 1e-6), then two per decade up to 1. Most bin probabilities are tiny,
-# so linear buckets would put almost every pair in the first one.
-_EDGES = np.concatenate([[0.0], np.logspace(-6, 0, 13)])
-
-# Repetitions of the simulated perfectly calibrated model behind the noise floors.
-_REPEATS = 20
-
 
 def _on_grid(
     log_prob_fn: LogProbFn, grid_fn: GridLogProbFn | None, grid: Grid, max_rows: int
@@ -42,57 +36,29 @@ def _grid_pass(
     *,
     grid: Grid,
     max_rows: int,
-    residual: np.ndarray | None = None,
-    coarse: Grid | None = None,
-    truth: Mapping[str, np.ndarray] | None = None,
-    hellinger_rows: int = 0,
-    calibration_rows: int = 0,
-    edges: Sequence[float] | None = None,
+    truth: Mapping[str, np.ndarray],
+    hellinger_rows: int,
 ) -> dict[str, Any]:
-    r"""Evaluates the model once on the grid of the first rows and feeds every grid metric.
+    r"""Evaluates the model and the truth on the grid of the first rows: the Hellinger distance.
 
     Conditions are taken in blocks small enough that a block's grid fits :py:`max_rows`, so
     memory stays bounded whatever the number of rows.
     """
 
-    if truth is not None and hellinger_rows:
-        if "weight" not in truth:
-            raise ValueError("truth lacks 'weight'")
-        if len(truth["weight"]) != len(condition):
-            raise ValueError(
-                f"truth has {len(truth['weight'])} rows, condition has {len(condition)}"
-            )
+    if "weight" not in truth:
+        raise ValueError("truth lacks 'weight'")
+    if len(truth["weight"]) != len(condition):
+        raise ValueError(f"truth has {len(truth['weight'])} rows, condition has {len(condition)}")
 
-    n = max(hellinger_rows, calibration_rows)
     block = max(1, max_rows // grid.size)
+    to_truth = _Hellinger(grid)
+    for rows in _blocks(hellinger_rows, block):
+        probs, mass = _normalise(on_grid(condition[rows]), grid.volume)
+        part = {key: np.asarray(truth[key])[rows] for key in _TRUTH}
+        true_probs, true_mass = _normalise(grid_true_log_prob(part, grid), grid.volume)
+        to_truth.add(probs, mass, true_probs, true_mass)
 
-    to_truth = _Hellinger(grid) if hellinger_rows else None
-    to_data = _Calibration(grid, coarse, edges) if calibration_rows and coarse else None
-
-    for rows in _blocks(n, block):
-        start = rows.start
-        log_f = on_grid(condition[rows])
-        probs, mass = _normalise(log_f, grid.volume)
-
-        if to_truth is not None and start < hellinger_rows:
-            h = slice(start, min(rows.stop, hellinger_rows))
-            part = {key: np.asarray(truth[key])[h] for key in _TRUTH}
-            true_log_f = grid_true_log_prob(part, grid)
-            true_probs, true_mass = _normalise(true_log_f, grid.volume)
-            to_truth.add(probs[: h.stop - start], mass[: h.stop - start], true_probs, true_mass)
-
-        if to_data is not None and start < calibration_rows:
-            c = slice(start, min(rows.stop, calibration_rows))
-            to_data.add(probs[: c.stop - start], residual[c])
-
-    return {
-        "hellinger": None if to_truth is None else to_truth.result(),
-        **(
-            {"marginal_hellinger": None, "calibration": None}
-            if to_data is None
-            else to_data.result()
-        ),
-    }
+    return {"hellinger": to_truth.result()}
 
 
 class _Hellinger:
@@ -124,89 +90,6 @@ class _Hellinger:
             "bins": list(self.grid.bins),
             "model_grid_mass": float(np.concatenate(self.mass).mean()),
             "true_grid_mass": float(np.concatenate(self.true_mass).mean()),
-        }
-
-
-class _Calibration:
-    r"""Accumulates, on the coarse grid, the calibration buckets and the marginal densities of the
-    rows within the bounds, with draws of a perfectly calibrated model for the noise floors."""
-
-    def __init__(self, grid: Grid, coarse: Grid, edges: Sequence[float] | None) -> None:
-        edges = _EDGES if edges is None else np.asarray(edges, dtype=np.float64)
-        if edges.ndim != 1 or len(edges) < 2 or edges[0] != 0 or edges[-1] != 1:
-            raise ValueError("edges must be a sequence of at least two numbers from 0 to 1")
-        if np.any(np.diff(edges) <= 0):
-            raise ValueError("edges must increase")
-
-        self.grid, self.coarse, self.edges = grid, coarse, edges
-        self.rng = np.random.default_rng(0)
-        buckets = len(edges) - 1
-        self.predicted = np.zeros(buckets)
-        self.count = np.zeros(buckets, dtype=np.int64)
-        self.hits = np.zeros(buckets, dtype=np.int64)
-        self.drawn_hits = np.zeros((_REPEATS, buckets), dtype=np.int64)
-        self.average = np.zeros(coarse.size)
-        self.histogram = np.zeros(coarse.size, dtype=np.int64)
-        self.drawn_histogram = np.zeros((_REPEATS, coarse.size), dtype=np.int64)
-        self.outside = 0
-
-    def add(self, probs: np.ndarray, residual: np.ndarray) -> None:
-        hit = self.coarse.locate(residual)
-        inside = hit >= 0
-        self.outside += int((~inside).sum())
-        probs, hit = self.grid.pool(probs[inside], self.coarse), hit[inside]
-
-        # Searching the inner edges puts p = 1 in the last bucket and p = 0 in the first.
-        bucket = np.searchsorted(self.edges[1:-1], probs, side="right")
-        rows = np.arange(len(hit))
-        buckets = len(self.edges) - 1
-        self.predicted += np.bincount(bucket.ravel(), probs.ravel(), buckets)
-        self.count += np.bincount(bucket.ravel(), minlength=buckets)
-        self.hits += np.bincount(bucket[rows, hit], minlength=buckets)
-        self.average += probs.sum(axis=0)
-        self.histogram += np.bincount(hit, minlength=self.coarse.size)
-
-        # A row with no mass on the grid predicts nothing to draw from.
-        live = probs.sum(axis=1) > 0
-        cdf = np.cumsum(probs[live], axis=1)
-        u = self.rng.random((int(live.sum()), _REPEATS, 1)) * cdf[:, None, -1:]
-        drawn = np.minimum((u >= cdf[:, None, :]).sum(axis=-1), self.coarse.size - 1)
-        drawn_bucket = np.take_along_axis(bucket[live], drawn, axis=1)
-        for r in range(_REPEATS):
-            self.drawn_hits[r] += np.bincount(drawn_bucket[:, r], minlength=buckets)
-            self.drawn_histogram[r] += np.bincount(drawn[:, r], minlength=self.coarse.size)
-
-    def result(self) -> dict[str, Any]:
-        n = int(self.histogram.sum())
-        keep = self.count > 0
-
-        average = self.average / max(self.average.sum(), np.finfo(float).tiny)
-        marginal = float(hellinger(average, self.histogram / max(n, 1)))
-        floor = hellinger(average, self.drawn_histogram / max(n, 1)).mean()
-
-        error = np.abs(self.predicted - self.hits).sum() / max(2 * n, 1)
-        error_floor = np.abs(self.predicted - self.drawn_hits).sum(axis=1).mean() / max(2 * n, 1)
-
-        return {
-            "marginal_hellinger": {
-                "value": marginal if n else math.nan,
-                "floor": float(floor) if n else math.nan,
-                "rows": n,
-                "bins": list(self.coarse.bins),
-            },
-            "calibration": {
-                "lower": self.edges[:-1][keep],
-                "upper": self.edges[1:][keep],
-                "predicted": self.predicted[keep] / self.count[keep],
-                "observed": self.hits[keep] / self.count[keep],
-                "count": self.count[keep],
-                "hits": self.hits[keep],
-                "ece": float(error) if n else math.nan,
-                "ece_floor": float(error_floor) if n else math.nan,
-                "rows": n,
-                "rows_outside_bounds": self.outside,
-                "bins": list(self.coarse.bins),
-            },
         }
 
 

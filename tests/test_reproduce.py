@@ -1,0 +1,110 @@
+"""zoo reproduce: the path from recipe to table, its resumption, and its bad input."""
+
+import json
+
+import numpy as np
+import pytest
+
+from zoo.cli import run
+from zoo.errors import InputError
+from zoo.reproduce import PAPER, TABLES, reproduce, select_cells
+from zoo.reproduce.cell import LOG_PROB, RECORD
+from zoo.reproduce.run import QUICK_SPLITS
+
+ROWS = ["fixed-gaussian", "gmm"]
+
+
+@pytest.fixture(scope="module")
+def quick(tmp_path_factory):
+    r"""``table1 --quick`` on one column, two rows."""
+    root = tmp_path_factory.mktemp("reproduce")
+    result = reproduce("table1", root=root, columns=["param-k1"], rows=ROWS, quick=True)
+    return root, result
+
+
+def test_every_cell_has_a_family_and_every_paper_row_a_value():
+    for table in TABLES.values():
+        for cell in table.cells:
+            assert cell.column in table.columns
+            if cell.paper_row is not None:
+                assert cell.paper_row in PAPER[table.name][cell.column]
+        names = [(cell.column, cell.name) for cell in table.cells]
+        assert len(names) == len(set(names))
+    # the discretized family only where K <= 3
+    assert not select_cells(TABLES["table1"], ["scalar-k6"], ["discretized"])
+
+
+def test_quick_writes_the_table_beside_the_paper_cards_and_exports(quick):
+    root, result = quick
+    table = json.loads(result.json.read_text())
+    assert result.json.parent == root / "results" and table["quick"] is True
+    rows = table["columns"]["param-k1"]["rows"]
+    assert [row["name"] for row in rows] == ROWS
+    gmm = rows[1]
+    assert gmm["paper"] == {
+        "row": "gmm",
+        "nll": 0.314,
+        "gap": pytest.approx(0.004),
+        "hellinger": 0.033,
+    }
+    # the gap is paired to the truth, whose NLL the table also gives
+    truth = table["columns"]["param-k1"]["truth_nll"]
+    assert gmm["gap"] == pytest.approx(gmm["nll"] - truth, abs=1e-9)
+    assert 0 < gmm["hellinger"] < 1 and gmm["ece"] is not None
+    for name in ROWS:
+        folder = root / "param-k1" / name
+        assert (folder / "export" / "manifest.json").exists()
+        assert (folder / "export" / "README.md").exists()
+        assert (root / "cards" / f"{name}.param-k1.md").exists()
+        assert len(np.load(folder / LOG_PROB)) == QUICK_SPLITS["test"]
+    markdown = result.markdown.read_text()
+    assert "| gmm |" in markdown and "0.314" in markdown
+
+
+def test_a_rerun_keeps_finished_cells_and_an_unscored_run_is_not_retrained(quick):
+    root, _ = quick
+    folder = root / "param-k1" / "gmm"
+    weights = (folder / "model.safetensors").stat().st_mtime_ns
+    record = (folder / RECORD).read_text()
+    reproduce("table1", root=root, columns=["param-k1"], rows=["gmm"], quick=True)
+    assert (folder / RECORD).read_text() == record
+
+    (folder / RECORD).unlink()
+    log = (folder / "train_log.jsonl").read_text()
+    again = reproduce("table1", root=root, columns=["param-k1"], rows=["gmm"], quick=True)
+    assert (folder / "model.safetensors").stat().st_mtime_ns == weights
+    assert (folder / "train_log.jsonl").read_text() == log
+    # both rows are still in the table, though one was selected
+    assert len(again.table["columns"]["param-k1"]["rows"]) == 2
+
+
+def test_a_folder_of_another_run_is_refused(quick):
+    root, _ = quick
+    config = root / "param-k1" / "gmm" / "config.json"
+    saved = config.read_text()
+    data = json.loads(saved)
+    data["training"]["learning_rate"] = 0.5
+    config.write_text(json.dumps(data))
+    (config.parent / RECORD).rename(config.parent / "record.bak")
+    try:
+        with pytest.raises(InputError, match="holds a run of other settings"):
+            reproduce("table1", root=root, columns=["param-k1"], rows=["gmm"], quick=True)
+    finally:
+        config.write_text(saved)
+        (config.parent / "record.bak").rename(config.parent / RECORD)
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["table3"], "no table 'table3'"),
+        (["table1", "--column", "scalar-k9"], "no column scalar-k9"),
+        (["table2", "--family", "gmm-k9"], "no row gmm-k9"),
+        (["table1", "--workers", "0"], "workers must be at least 1"),
+    ],
+)
+def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys, argv, message):
+    assert run(["reproduce", *argv, "--root", str(tmp_path), "--quick"]) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1
+    assert not any(tmp_path.iterdir())

@@ -1,0 +1,215 @@
+r"""One cell of a table, from its dataset to its card: train (or resume), evaluate, export, time
+and describe, each step skipped where the cell's folder already holds its result."""
+
+__all__ = [
+    "LOG_PROB",
+    "RECORD",
+    "CellTask",
+    "read_record",
+    "run_cell",
+]
+
+import dataclasses
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+import zoo
+from zoo.checkpoint import CONFIG, LAST_STATE
+from zoo.errors import InputError
+from zoo.files import write_json
+from zoo.reproduce.cells import Cell
+
+RECORD = "reproduce.json"
+r"""The file of a finished cell: its settings, code version, recipe hash, metrics and times."""
+
+LOG_PROB = "test_log_prob.npy"
+r"""Every test row's log-density under the cell's model, for paired comparisons of rows."""
+
+
+@dataclass(frozen=True)
+class CellTask:
+    r"""A cell to run, with where its dataset is and where it goes.
+
+    Arguments:
+        cell: The cell.
+        dataset: The built dataset's folder.
+        recipe_hash: The hash of the recipe that built it.
+        folder: The cell's run folder; its export goes to ``folder/export``.
+        cards: The folder of model cards.
+        training: The cell's training settings, with ``--quick``'s applied.
+        evaluation: Options of :func:`zoo.evaluate.evaluate_run`.
+        bench_seconds: Time per engine that :func:`zoo.bench.bench` spends on each graph.
+        bench_torch: Whether the bench times torch eager beside onnxruntime.
+    """
+
+    cell: Cell
+    dataset: Path
+    recipe_hash: str
+    folder: Path
+    cards: Path
+    training: dict[str, Any]
+    evaluation: dict[str, Any]
+    bench_seconds: float
+    bench_torch: bool
+
+    def settings(self) -> dict[str, Any]:
+        r"""What a finished cell's record must repeat for the cell to count as done."""
+        return {
+            **self.cell.settings(),
+            "training": self.training,
+            "evaluation": self.evaluation,
+            "recipe_hash": self.recipe_hash,
+            "code_version": zoo.__version__,
+        }
+
+
+def read_record(task: CellTask) -> dict[str, Any] | None:
+    r"""The cell's record if it is finished with the task's settings, else ``None``."""
+    record = _read(task.folder / RECORD)
+    return record if record is not None and record.get("settings") == task.settings() else None
+
+
+def run_cell(task: CellTask) -> dict[str, Any]:
+    r"""Runs a cell to the end and returns its record (the content of ``reproduce.json``).
+
+    A record with the same settings, recipe hash and code version means the cell is done and is
+    returned as it is. Otherwise a finished training with those settings is kept, an interrupted
+    one resumes, and evaluation, export, timing and card are redone.
+
+    Raises:
+        InputError: The folder holds a run of other settings, data or code version.
+    """
+    import torch
+
+    torch.set_num_threads(1)
+    record = read_record(task)
+    if record is not None:
+        return record
+
+    start = time.perf_counter()
+    trained = _train(task)
+    steps = {"train": time.perf_counter() - start}
+    record = {
+        "table_cell": {"column": task.cell.column, "name": task.cell.name},
+        "model_id": task.cell.model_id,
+        "paper_row": task.cell.paper_row,
+        "note": task.cell.note,
+        "settings": task.settings(),
+        **trained,
+    }
+    record.update(_evaluate(task, steps))
+    record["seconds"] = steps
+    write_json(task.folder / RECORD, record)
+    return record
+
+
+def _train(task: CellTask) -> dict[str, Any]:
+    r"""Trains the cell's run, resumes it, or keeps it where it is finished."""
+    from zoo.train import TrainConfig, train
+
+    config = TrainConfig(**task.training)
+    folder = task.folder
+    resume = False
+    if (folder / CONFIG).exists():
+        if not _same_run(folder, task, config):
+            raise InputError(
+                f"{folder} holds a run of other settings, data or code version than cell "
+                f"{task.cell.model_id}; move it away to train the cell again"
+            )
+        if _finished(folder, config):
+            return _trained(folder)
+        resume = True
+    train(
+        task.dataset,
+        task.cell.family,
+        out=folder,
+        config=config,
+        hyperparameters=task.cell.hyperparameters,
+        resume=resume,
+        progress=False,
+        model_id=task.cell.model_id,
+    )
+    return _trained(folder)
+
+
+def _same_run(folder: Path, task: CellTask, config: Any) -> bool:
+    r"""Whether a run folder was trained as the cell: family, settings, data and code version."""
+    run = json.loads((folder / CONFIG).read_text())
+    training = {k: v for k, v in run["training"].items() if k != "rows_outside_bounds_dropped"}
+    hyperparameters = run["hyperparameters"]
+    return (
+        run["family"] == task.cell.family
+        and run["model_id"] == task.cell.model_id
+        and run["dataset"]["recipe_hash"] == task.recipe_hash
+        and run["code_version"] == zoo.__version__
+        and training == dataclasses.asdict(config)
+        and all(hyperparameters.get(k) == v for k, v in task.cell.hyperparameters.items())
+    )
+
+
+def _finished(folder: Path, config: Any) -> bool:
+    r"""Whether a run reached its end: the last epoch of its schedule, or an early stop. A
+    family with nothing to train is finished once it is fitted."""
+    state = _read(folder / LAST_STATE)
+    if state is None:
+        return (folder / "model.safetensors").exists()
+    return state["epoch"] >= config.max_epochs or state["stale_epochs"] >= config.patience
+
+
+def _trained(folder: Path) -> dict[str, Any]:
+    r"""The epochs and training seconds the run's log recorded."""
+    lines = (folder / "train_log.jsonl").read_text().splitlines()
+    last = json.loads(lines[-1])
+    return {"epochs": last["epoch"], "train_seconds": last["seconds"]}
+
+
+def _evaluate(task: CellTask, steps: dict[str, float]) -> dict[str, Any]:
+    r"""Scores, exports, times and describes the cell's run; records each step's seconds."""
+    from zoo.bench import bench
+    from zoo.card import write_model_card
+    from zoo.checkpoint import load_model
+    from zoo.data import Dataset
+    from zoo.evaluate import evaluate_run, numpy_log_prob
+    from zoo.export import export_run
+
+    run, export = task.folder, task.folder / "export"
+    start = time.perf_counter()
+    metrics = evaluate_run(run, data=task.dataset, **task.evaluation)
+    arrays = Dataset.open(task.dataset).split("test").load()
+    log_prob = numpy_log_prob(load_model(run))(arrays["condition"], arrays["residual"])
+    np.save(run / LOG_PROB, log_prob.astype(np.float64))
+    steps["evaluate"] = time.perf_counter() - start
+
+    start = time.perf_counter()
+    export_run(run, out=export)
+    steps["export"] = time.perf_counter() - start
+    start = time.perf_counter()
+    write_json(
+        export / "bench.json",
+        bench(export, torch_eager=task.bench_torch, seconds=task.bench_seconds),
+    )
+    steps["bench"] = time.perf_counter() - start
+    write_model_card(run, export, out=task.cards / f"{task.cell.model_id}.md")
+    return {"metrics": _summary(metrics)}
+
+
+def _summary(metrics: dict[str, Any]) -> dict[str, Any]:
+    r"""The metrics a table shows; the full ones stay in the run's ``metrics.json``."""
+    keys = ("nll", "hellinger", "marginal_hellinger", "factors")
+    summary = {key: metrics.get(key) for key in keys}
+    calibration = metrics.get("calibration")
+    if calibration is not None:
+        summary["calibration"] = calibration
+    return summary
+
+
+def _read(path: Path) -> dict[str, Any] | None:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None

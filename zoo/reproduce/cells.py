@@ -1,0 +1,340 @@
+r"""The cells of the paper's Tables I and II: which family each row trains on which dataset, with
+which settings, and the paper's value beside it."""
+
+__all__ = [
+    "PAPER",
+    "TABLES",
+    "Cell",
+    "Table",
+]
+
+from dataclasses import dataclass, field
+from typing import Any
+
+
+@dataclass(frozen=True)
+class Cell:
+    r"""One model of a table: a family trained on a column's dataset.
+
+    Arguments:
+        column: The dataset, a recipe in ``datasets/`` (``scalar-k1``, ``trn-synthetic``).
+        name: The row, unique within the column: the family, or the family and what sets it
+            apart (``gmm-k3``, ``discretized-64``).
+        family: The family id of :data:`zoo.models.FAMILIES`.
+        training: The :class:`zoo.train.TrainConfig` settings that differ from its defaults.
+        hyperparameters: The family's constructor options.
+        paper_row: The paper's row this cell stands beside, if any.
+        note: What the row is, for the table.
+    """
+
+    column: str
+    name: str
+    family: str
+    training: dict[str, Any] = field(default_factory=dict)
+    hyperparameters: dict[str, Any] = field(default_factory=dict)
+    paper_row: str | None = None
+    note: str = ""
+
+    @property
+    def model_id(self) -> str:
+        r"""``<name>.<column>``: the run's name in its card and export."""
+        return f"{self.name}.{self.column}"
+
+    def settings(self) -> dict[str, Any]:
+        r"""What makes a finished cell the same cell: its family and settings."""
+        return {
+            "family": self.family,
+            "training": self.training,
+            "hyperparameters": self.hyperparameters,
+        }
+
+
+@dataclass(frozen=True)
+class Table:
+    r"""A table to reproduce: its columns, its cells and how they are scored.
+
+    Arguments:
+        name: ``table1`` or ``table2``.
+        title: The paper's caption.
+        columns: The datasets, in the paper's order.
+        cells: Every cell of every column.
+        evaluation: Options of :func:`zoo.evaluate.evaluate_run` for every cell.
+    """
+
+    name: str
+    title: str
+    columns: tuple[str, ...]
+    cells: tuple[Cell, ...]
+    evaluation: dict[str, Any] = field(default_factory=dict)
+
+
+# The paper's Table I: (NLL, mean Hellinger distance to the truth) per row and column; None
+# where it has no value ("n/a"). Its perfect reference is the true density's NLL.
+# Table II: (NLL, Hellinger distance of the average predicted density to the residuals').
+PAPER: dict[str, dict[str, dict[str, tuple[float | None, float | None]]]] = {
+    "table1": {
+        "scalar-k1": {
+            "gaussian": (0.688, 0.116),
+            "gmm": (0.634, 0.041),
+            "discretized": (0.645, 0.061),
+            "flow": (0.901, 0.070),
+            "truth": (0.626, 0.0),
+        },
+        "scalar-k2": {
+            "gaussian": (1.432, 0.254),
+            "gmm": (1.203, 0.101),
+            "discretized": (1.171, 0.032),
+            "flow": (1.194, 0.123),
+            "truth": (1.160, 0.0),
+        },
+        "scalar-k6": {
+            "gaussian": (3.247, None),
+            "gmm": (2.049, None),
+            "discretized": (None, None),
+            "flow": (1.927, None),
+            "truth": (1.834, 0.0),
+        },
+        "param-k1": {
+            "gaussian": (0.376, 0.149),
+            "gmm": (0.314, 0.033),
+            "discretized": (0.338, 0.057),
+            "flow": (0.514, 0.085),
+            "truth": (0.310, 0.0),
+        },
+        "param-k2": {
+            "gaussian": (0.809, 0.128),
+            "gmm": (0.747, 0.076),
+            "discretized": (0.946, 0.079),
+            "flow": (0.944, 0.056),
+            "truth": (0.724, 0.0),
+        },
+        "image-k2": {
+            "gaussian": (0.956, 0.133),
+            "gmm": (0.894, 0.097),
+            "discretized": (1.245, 0.096),
+            "flow": (1.117, 0.104),
+            "truth": (0.790, 0.0),
+        },
+    },
+    "table2": {
+        "trn-synthetic": {
+            "fixed-gaussian": (5.22, 0.201),
+            "gmm": (4.56, 0.092),
+            "discretized": (3.24, 0.044),
+            "flow": (2.99, 0.088),
+        },
+    },
+}
+
+# Settings per column, found by benchmarks/train_families.py (scalar-k1, scalar-k2) and by the
+# quick runs measured for the other columns: the epochs fit one core in under half an hour a
+# cell; the gmm runs its whole cosine schedule where that gave a lower gap than stopping early.
+_SCALAR_K1 = (
+    Cell("scalar-k1", "fixed-gaussian", "fixed-gaussian"),
+    Cell("scalar-k1", "gaussian", "gaussian", {"max_epochs": 200}, paper_row="gaussian"),
+    Cell(
+        "scalar-k1",
+        "gmm",
+        "gmm",
+        {"max_epochs": 300, "patience": 300},
+        {"components": 16, "width": 64},
+        paper_row="gmm",
+    ),
+    Cell("scalar-k1", "discretized", "discretized", {"max_epochs": 100}, paper_row="discretized"),
+    Cell("scalar-k1", "flow", "flow", {"max_epochs": 150}, paper_row="flow"),
+)
+_SCALAR_K2 = (
+    Cell("scalar-k2", "fixed-gaussian", "fixed-gaussian"),
+    Cell("scalar-k2", "gaussian", "gaussian", {"max_epochs": 200}, paper_row="gaussian"),
+    Cell(
+        "scalar-k2",
+        "gmm",
+        "gmm",
+        {"max_epochs": 300, "patience": 300, "learning_rate": 3e-3},
+        {"components": 16},
+        paper_row="gmm",
+    ),
+    Cell(
+        "scalar-k2",
+        "discretized",
+        "discretized",
+        {"max_epochs": 25, "patience": 5},
+        paper_row="discretized",
+    ),
+    Cell(
+        "scalar-k2",
+        "flow",
+        "flow",
+        {"max_epochs": 100, "learning_rate": 3e-3},
+        {"coupling": "spline"},
+        paper_row="flow",
+    ),
+)
+_SCALAR_K6 = (
+    Cell("scalar-k6", "fixed-gaussian", "fixed-gaussian"),
+    Cell("scalar-k6", "gaussian", "gaussian", {"max_epochs": 200}, paper_row="gaussian"),
+    Cell(
+        "scalar-k6",
+        "gmm",
+        "gmm",
+        {"max_epochs": 200, "patience": 200, "learning_rate": 3e-3},
+        {"components": 16},
+        paper_row="gmm",
+    ),
+    Cell(
+        "scalar-k6",
+        "flow",
+        "flow",
+        {"max_epochs": 100, "learning_rate": 3e-3},
+        {"coupling": "spline"},
+        paper_row="flow",
+    ),
+)
+_PARAM_K1 = (
+    Cell("param-k1", "fixed-gaussian", "fixed-gaussian"),
+    Cell("param-k1", "gaussian", "gaussian", {"max_epochs": 100}, paper_row="gaussian"),
+    Cell(
+        "param-k1",
+        "gmm",
+        "gmm",
+        {"max_epochs": 30, "learning_rate": 3e-3},
+        {"components": 8},
+        paper_row="gmm",
+    ),
+    Cell("param-k1", "discretized", "discretized", {"max_epochs": 50}, paper_row="discretized"),
+    Cell("param-k1", "flow", "flow", {"max_epochs": 100}, paper_row="flow"),
+)
+_PARAM_K2 = (
+    Cell("param-k2", "fixed-gaussian", "fixed-gaussian"),
+    Cell("param-k2", "gaussian", "gaussian", {"max_epochs": 100}, paper_row="gaussian"),
+    Cell(
+        "param-k2",
+        "gmm",
+        "gmm",
+        {"max_epochs": 30, "learning_rate": 3e-3},
+        {"components": 8},
+        paper_row="gmm",
+    ),
+    Cell(
+        "param-k2",
+        "discretized",
+        "discretized",
+        {"max_epochs": 25, "patience": 5},
+        paper_row="discretized",
+    ),
+    Cell(
+        "param-k2",
+        "flow",
+        "flow",
+        {"max_epochs": 60, "learning_rate": 3e-3},
+        {"coupling": "spline"},
+        paper_row="flow",
+    ),
+)
+_IMAGE_K2 = (
+    Cell("image-k2", "fixed-gaussian", "fixed-gaussian"),
+    Cell("image-k2", "gaussian", "gaussian", {"max_epochs": 30}, paper_row="gaussian"),
+    Cell(
+        "image-k2",
+        "gmm",
+        "gmm",
+        {"max_epochs": 30, "learning_rate": 3e-3},
+        {"components": 5},
+        paper_row="gmm",
+    ),
+    Cell(
+        "image-k2",
+        "discretized",
+        "discretized",
+        {"max_epochs": 15, "patience": 5},
+        paper_row="discretized",
+    ),
+    Cell(
+        "image-k2",
+        "flow",
+        "flow",
+        {"max_epochs": 30, "learning_rate": 3e-3},
+        {"coupling": "spline"},
+        paper_row="flow",
+    ),
+)
+
+# Table II on the TRN surfaces. The paper's gmm has 3 components and a background; 8 fit this
+# data better. Its discretized model has pixel bins (41 over the ±20.5 px window); 64 bins
+# (0.64 px) let an inlier, whose median error is 0.11 px, score below a fixed Gaussian.
+_TRN = (
+    Cell(
+        "trn-synthetic",
+        "fixed-gaussian",
+        "fixed-gaussian",
+        hyperparameters={"background": True},
+        paper_row="fixed-gaussian",
+        note="fixed Gaussian + background, as TRN systems use",
+    ),
+    Cell(
+        "trn-synthetic",
+        "gaussian",
+        "gaussian",
+        {"max_epochs": 20},
+        {"width": 128, "depth": 3},
+    ),
+    Cell(
+        "trn-synthetic",
+        "gmm-k3",
+        "gmm",
+        {"max_epochs": 40},
+        {"width": 128, "depth": 3, "components": 3, "background": True},
+        paper_row="gmm",
+        note="the paper's choice: 3 components and a background",
+    ),
+    Cell(
+        "trn-synthetic",
+        "gmm",
+        "gmm",
+        {"max_epochs": 40},
+        {"width": 128, "depth": 3, "components": 8, "background": True},
+        note="8 components and a background",
+    ),
+    Cell(
+        "trn-synthetic",
+        "discretized",
+        "discretized",
+        {"max_epochs": 20},
+        {"width": 128, "depth": 3, "bins": 41},
+        paper_row="discretized",
+        note="pixel bins, as the paper's",
+    ),
+    Cell(
+        "trn-synthetic",
+        "discretized-64",
+        "discretized",
+        {"max_epochs": 12},
+        {"width": 128, "depth": 3, "bins": 64},
+        note="0.64 px bins",
+    ),
+    Cell(
+        "trn-synthetic",
+        "flow",
+        "flow",
+        {"max_epochs": 12},
+        {"width": 128, "depth": 3},
+        paper_row="flow",
+    ),
+)
+
+TABLES: dict[str, Table] = {
+    "table1": Table(
+        "table1",
+        "Evaluation results for simulation experiments",
+        ("scalar-k1", "scalar-k2", "scalar-k6", "param-k1", "param-k2", "image-k2"),
+        _SCALAR_K1 + _SCALAR_K2 + _SCALAR_K6 + _PARAM_K1 + _PARAM_K2 + _IMAGE_K2,
+    ),
+    "table2": Table(
+        "table2",
+        "Evaluation results for TRN experiments",
+        ("trn-synthetic",),
+        _TRN,
+        # The paper's Fig. 7: pixel bins, whose probabilities span five orders of magnitude.
+        {"calibration_bins": 41, "calibration_rows": 2000, "samples": 20000},
+    ),
+}

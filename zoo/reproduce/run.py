@@ -1,0 +1,208 @@
+r"""``zoo reproduce``: build a table's datasets, run its cells (resuming finished ones) and write
+the table beside the paper's values."""
+
+__all__ = [
+    "QUICK_SPLITS",
+    "ReproduceResult",
+    "reproduce",
+    "select_cells",
+]
+
+import dataclasses
+import multiprocessing
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import zoo
+from zoo.data import build_dataset, load_recipe
+from zoo.data.recipe import Recipe
+from zoo.errors import InputError
+from zoo.files import write_json
+from zoo.machine import describe_machine
+from zoo.reproduce.cell import CellTask, read_record, run_cell
+from zoo.reproduce.cells import TABLES, Cell, Table
+from zoo.reproduce.tables import table_json, table_markdown
+
+RECIPES = Path(__file__).resolve().parent.parent.parent / "datasets"
+
+QUICK_SPLITS = {"train": 2000, "val": 500, "test": 500}
+r"""The splits of ``--quick``'s datasets: enough rows to run every step, not to learn."""
+
+# --quick: two epochs, metrics on few rows and samples, a bench of onnxruntime alone.
+_QUICK_TRAINING = {"max_epochs": 2, "patience": 2}
+_QUICK_EVALUATION = {"calibration_rows": 100, "samples": 200}
+_BENCH_SECONDS = {False: 0.5, True: 0.01}
+
+
+@dataclass(frozen=True)
+class ReproduceResult:
+    r"""What ``zoo reproduce`` wrote: the table's JSON and Markdown, and its records."""
+
+    json: Path
+    markdown: Path
+    table: dict[str, Any]
+
+
+def select_cells(table: Table, columns: list[str] | None, rows: list[str] | None) -> list[Cell]:
+    r"""The table's cells of the given columns and rows (a row is picked by its name or its
+    family); all of them by default.
+
+    Raises:
+        InputError: A column or row the table does not have.
+    """
+    for asked, known, what in (
+        (columns, table.columns, "column"),
+        (rows, sorted({c.name for c in table.cells} | {c.family for c in table.cells}), "row"),
+    ):
+        unknown = sorted(set(asked or ()) - set(known))
+        if unknown:
+            raise InputError(
+                f"{table.name} has no {what} {', '.join(unknown)}; choose from {', '.join(known)}"
+            )
+    return [
+        cell
+        for cell in table.cells
+        if (not columns or cell.column in columns)
+        and (not rows or cell.name in rows or cell.family in rows)
+    ]
+
+
+def _recipe(column: str, quick: bool) -> Recipe:
+    recipe = load_recipe(RECIPES / f"{column}.toml")
+    if not quick:
+        return recipe
+    return dataclasses.replace(
+        recipe,
+        name=f"{recipe.name}-quick",
+        splits=QUICK_SPLITS,
+        shard_rows=min(recipe.shard_rows, 1000),
+    )
+
+
+def reproduce(
+    name: str,
+    root: Path = Path("runs/reproduce"),
+    columns: list[str] | None = None,
+    rows: list[str] | None = None,
+    workers: int = 1,
+    quick: bool = False,
+    data_root: Path = Path("datasets"),
+    results: Path = Path("cards/results"),
+    cards: Path = Path("cards/models"),
+    command: str = "",
+) -> ReproduceResult:
+    r"""Reproduces one of the paper's tables.
+
+    Builds each column's dataset from its committed recipe, then runs every selected cell with
+    :func:`zoo.reproduce.cell.run_cell` (train, evaluate, export, time, card), ``workers`` cells
+    at a time on one thread each, the longest first. A cell whose folder records the same
+    settings, recipe hash and code version is not run again, and an interrupted training
+    resumes, so a rerun continues where a run stopped. The table covers every cell of the
+    table that has a record, selected now or before.
+
+    Arguments:
+        name: ``table1`` or ``table2``.
+        root: Folder of the cells, ``<root>/<column>/<row>/``.
+        columns: The columns to run, all by default.
+        rows: The rows to run, by name or family, all by default.
+        workers: Cells run at once.
+        quick: Tiny datasets (:data:`QUICK_SPLITS`, named ``<name>-quick``) and two epochs: a
+            test of the path, never a result. Datasets, cards and the table then all go under
+            ``root``.
+        data_root: Folder of the datasets.
+        results: Folder of ``<name>.md`` and ``<name>.json``.
+        cards: Folder of the model cards.
+        command: The command line, for the table's header.
+
+    Raises:
+        InputError: An unknown table, column or row; a dataset folder or cell folder that holds
+            another recipe's build or another run.
+    """
+    if name not in TABLES:
+        raise InputError(f"no table {name!r}; choose from {', '.join(TABLES)}")
+    if workers < 1:
+        raise InputError(f"workers must be at least 1, got {workers}")
+    table = TABLES[name]
+    selected = select_cells(table, columns, rows)
+    if quick:
+        data_root, results, cards = root / "datasets", root / "results", root / "cards"
+
+    start = time.perf_counter()
+    built = {}
+    for column in table.columns:
+        recipe = _recipe(column, quick)
+        folder = data_root / recipe.name / recipe.version
+        if any(cell.column == column for cell in selected):
+            dataset_cards = None if quick else Path("cards/datasets")
+            build_dataset(recipe, root=data_root, workers=workers, cards_dir=dataset_cards)
+        if (folder / "manifest.json").exists():
+            built[column] = (folder, recipe.hash)
+
+    tasks = [
+        _task(cell, built[cell.column], root, cards, table, quick)
+        for cell in table.cells
+        if cell.column in built
+    ]
+    todo = [task for task in tasks if task.cell in selected]
+    # The longest trainings first, so that the workers finish together.
+    todo.sort(key=lambda task: -task.training.get("max_epochs", 0))
+    _run(todo, workers)
+
+    records: dict[str, list[dict[str, Any]]] = {}
+    folders: dict[str, dict[str, Path]] = {}
+    for task in tasks:
+        record = read_record(task)
+        if record is not None:
+            records.setdefault(task.cell.column, []).append(record)
+            folders.setdefault(task.cell.column, {})[task.cell.name] = task.folder
+    result = table_json(table, records, folders)
+    machine = describe_machine()
+    result.update(
+        machine=machine,
+        code_version=zoo.__version__,
+        quick=quick,
+        command=command,
+        wall_seconds=time.perf_counter() - start,
+    )
+    results.mkdir(parents=True, exist_ok=True)
+    json_path, markdown_path = results / f"{name}.json", results / f"{name}.md"
+    write_json(json_path, result)
+    markdown_path.write_text(table_markdown(result, command, machine))
+    return ReproduceResult(json_path, markdown_path, result)
+
+
+def _task(
+    cell: Cell, dataset: tuple[Path, str], root: Path, cards: Path, table: Table, quick: bool
+) -> CellTask:
+    training = {**cell.training, **_QUICK_TRAINING} if quick else dict(cell.training)
+    evaluation = {**table.evaluation, **(_QUICK_EVALUATION if quick else {})}
+    return CellTask(
+        cell=cell,
+        dataset=dataset[0],
+        recipe_hash=dataset[1],
+        folder=root / cell.column / cell.name,
+        cards=cards,
+        training=training,
+        evaluation=evaluation,
+        bench_seconds=_BENCH_SECONDS[quick],
+        bench_torch=not quick,
+    )
+
+
+def _run(tasks: list[CellTask], workers: int) -> None:
+    r"""Runs the cells, in this process or in a pool of ``workers`` processes."""
+    from rich.progress import Progress
+
+    with Progress() as progress:
+        bar = progress.add_task("cells", total=len(tasks))
+        if workers == 1 or len(tasks) <= 1:
+            for task in tasks:
+                run_cell(task)
+                progress.advance(bar)
+            return
+        context = multiprocessing.get_context("spawn")
+        with context.Pool(min(workers, len(tasks)), maxtasksperchild=1) as pool:
+            for _ in pool.imap_unordered(run_cell, tasks):
+                progress.advance(bar)

@@ -1,0 +1,216 @@
+r"""A reproduced table as JSON and Markdown, each cell beside the paper's value."""
+
+__all__ = [
+    "table_json",
+    "table_markdown",
+]
+
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from zoo.reproduce.cell import LOG_PROB
+from zoo.reproduce.cells import PAPER, Table
+
+BASELINE = "fixed-gaussian"
+r"""The row that Table II compares every model with, row by row."""
+
+
+def table_json(
+    table: Table, records: dict[str, list[dict[str, Any]]], folders: dict[str, Path]
+) -> dict[str, Any]:
+    r"""The table's rows per column: the measured metrics, the paper's values and, for a column
+    without a truth, each model's paired NLL difference to the fixed Gaussian.
+
+    Arguments:
+        table: The table.
+        records: Per column, the records of its cells, in the table's order.
+        folders: Per column, the cells' run folders by cell name.
+    """
+    columns = {}
+    for column, rows in records.items():
+        paper = PAPER[table.name].get(column, {})
+        truth = paper.get("truth", (None, None))[0]
+        baseline = folders[column].get(BASELINE)
+        entries = [_row(record, paper, truth, baseline, folders[column]) for record in rows]
+        columns[column] = {"rows": entries, "paper_truth_nll": truth}
+        measured_truth = next(
+            (
+                r["metrics"]["nll"].get("true_nll")
+                for r in rows
+                if "true_nll" in r["metrics"]["nll"]
+            ),
+            None,
+        )
+        if measured_truth is not None:
+            columns[column]["truth_nll"] = measured_truth
+    return {"table": table.name, "title": table.title, "columns": columns}
+
+
+def _row(
+    record: dict[str, Any],
+    paper: dict[str, tuple[float | None, float | None]],
+    truth: float | None,
+    baseline: Path | None,
+    folders: dict[str, Path],
+) -> dict[str, Any]:
+    metrics, cell = record["metrics"], record["table_cell"]
+    nll = metrics["nll"]
+    hellinger = metrics.get("hellinger") or {}
+    marginal = metrics.get("marginal_hellinger") or {}
+    calibration = metrics.get("calibration") or {}
+    row_of_paper = record.get("paper_row")
+    paper_nll, paper_h = paper.get(row_of_paper, (None, None)) if row_of_paper else (None, None)
+    row = {
+        "name": cell["name"],
+        "model_id": record["model_id"],
+        "family": record["settings"]["family"],
+        "note": record.get("note", ""),
+        "nll": nll["nll_finite"],
+        "nll_se": nll["nll_finite_se"],
+        "out_of_bounds_fraction": nll["out_of_bounds_fraction"],
+        "gap": nll.get("gap"),
+        "gap_se": nll.get("gap_se"),
+        "hellinger": hellinger.get("mean"),
+        "hellinger_se": hellinger.get("se"),
+        "marginal_hellinger": marginal.get("value"),
+        "marginal_hellinger_floor": marginal.get("floor"),
+        "ece": calibration.get("ece"),
+        "ece_floor": calibration.get("ece_floor"),
+        "epochs": record["epochs"],
+        "train_seconds": record["train_seconds"],
+        "paper": {
+            "row": row_of_paper,
+            "nll": paper_nll,
+            "gap": None if paper_nll is None or truth is None else paper_nll - truth,
+            "hellinger": paper_h,
+        },
+        "factors": metrics.get("factors"),
+    }
+    if baseline is not None and truth is None:
+        row["below_baseline"], row["below_baseline_se"] = _paired_difference(
+            baseline / LOG_PROB, folders[cell["name"]] / LOG_PROB
+        )
+    return row
+
+
+def _paired_difference(baseline: Path, model: Path) -> tuple[float | None, float | None]:
+    r"""The mean and standard error of the baseline's NLL minus the model's, row by row, over
+    the rows where both are finite."""
+    difference = np.load(model) - np.load(baseline)
+    difference = difference[np.isfinite(difference)]
+    if len(difference) < 2:
+        return None, None
+    return float(difference.mean()), float(difference.std(ddof=1) / math.sqrt(len(difference)))
+
+
+def _value(value: float | None, se: float | None = None, digits: int = 3) -> str:
+    if value is None:
+        return "—"
+    text = f"{value:.{digits}f}"
+    return text + (f" ± {se:.{digits}f}" if se is not None else "")
+
+
+def _minutes(seconds: float) -> str:
+    return f"{seconds / 60:.1f} min"
+
+
+def table_markdown(result: dict[str, Any], command: str, machine: dict[str, Any]) -> str:
+    r"""The table as Markdown: one section per column, the paper's values beside ours."""
+    lines = [
+        f"# {result['title']} (paper's Table {'I' if result['table'] == 'table1' else 'II'})",
+        "",
+        f"Written by `{command}` on {machine['cpu']} ({machine['cores']} cores), one thread per "
+        "training; every number is read from the cells' run folders. Each model card is in "
+        "`cards/models/<row>.<column>.md`.",
+        "",
+    ]
+    for column, data in result["columns"].items():
+        lines += _column(column, data, result["table"])
+    return "\n".join(lines) + "\n"
+
+
+def _column(column: str, data: dict[str, Any], table: str) -> list[str]:
+    rows, lines = data["rows"], [f"## {column}", ""]
+    if table == "table1":
+        truth = data.get("truth_nll")
+        lines += [
+            f"True-density NLL of the test split {_value(truth, digits=4)}; the paper's perfect "
+            f"reference {_value(data['paper_truth_nll'])}. The gap is paired, row by row, to the "
+            "true density; the paper's gap is its NLL minus its reference.",
+            "",
+            "| model | NLL ± SE | gap to truth ± SE | Hellinger ± SE | paper NLL | paper gap "
+            "| paper H | epochs | training |",
+            "|---|---|---|---|---|---|---|---|---|",
+        ]
+        for row in rows:
+            paper = row["paper"]
+            lines.append(
+                f"| {row['name']} | {_value(row['nll'], row['nll_se'], 4)} "
+                f"| {_value(row['gap'], row['gap_se'], 4)} "
+                f"| {_value(row['hellinger'], row['hellinger_se'])} | {_value(paper['nll'])} "
+                f"| {_value(paper['gap'])} | {_value(paper['hellinger'])} | {row['epochs']} "
+                f"| {_minutes(row['train_seconds'])} |"
+            )
+        return [*lines, ""]
+
+    lines += [
+        "No analytic truth: no gap and no Hellinger distance to it. H is the paper's measure for "
+        "this case, the Hellinger distance between the average predicted density and the "
+        "histogram of the residuals on 1 px bins, with its floor (the value of a model that is "
+        'right, from its own draws). "Below fixed" is the fixed Gaussian\'s NLL minus the '
+        "model's, paired row by row, over rows both score. The paper's NLL is on its own "
+        "flight data and window, so only its ordering compares.",
+        "",
+        "| model | NLL ± SE | below fixed ± SE | out of bounds | H (floor) | ECE (floor) "
+        "| paper NLL | paper H | epochs | training |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for row in rows:
+        paper = row["paper"]
+        below = row.get("below_baseline")
+        below = "—" if row["name"] == BASELINE else _value(below, row.get("below_baseline_se"))
+        cells = [
+            row["name"],
+            _value(row["nll"], row["nll_se"]),
+            below,
+            f"{row['out_of_bounds_fraction']:.2%}",
+            f"{_value(row['marginal_hellinger'])} ({_value(row['marginal_hellinger_floor'])})",
+            f"{_value(row['ece'])} ({_value(row['ece_floor'])})",
+            _value(paper["nll"], digits=2),
+            _value(paper["hellinger"]),
+            str(row["epochs"]),
+            _minutes(row["train_seconds"]),
+        ]
+        lines.append("| " + " | ".join(cells) + " |")
+    lines.append("")
+    lines += _factors(rows)
+    return lines
+
+
+def _factors(rows: list[dict[str, Any]]) -> list[str]:
+    r"""The NLL ± SE of every model by each row label (match class, terrain)."""
+    first = next((row["factors"] for row in rows if row.get("factors")), None)
+    if not first:
+        return []
+    lines = []
+    for label, values in first.items():
+        names = list(values)
+        counts = ", ".join(f"{n}: {values[n]['rows']:,} rows" for n in names)
+        lines += [
+            f"NLL ± SE by {label.replace('_', ' ')} ({counts}):",
+            "",
+            "| model | " + " | ".join(names) + " |",
+            "|---|" + "---|" * len(names),
+        ]
+        for row in rows:
+            by = (row.get("factors") or {}).get(label, {})
+            cells = [
+                _value(by[n]["nll_finite"], by[n]["nll_finite_se"], 2) if n in by else "—"
+                for n in names
+            ]
+            lines.append(f"| {row['name']} | " + " | ".join(cells) + " |")
+        lines.append("")
+    return lines
