@@ -59,6 +59,8 @@ def test_quick_writes_the_table_beside_the_paper_cards_and_exports(quick):
         assert len(np.load(folder / LOG_PROB)) == QUICK_SPLITS["test"]
     markdown = result.markdown.read_text()
     assert "| gmm |" in markdown and "0.314" in markdown
+    figure = root / "results" / "table1-param-k1-calibration.png"
+    assert figure.read_bytes().startswith(b"\x89PNG") and figure.name in markdown
 
 
 def test_a_rerun_keeps_finished_cells_and_an_unscored_run_is_not_retrained(quick):

@@ -2,6 +2,7 @@ r"""Figures of an evaluation: reliability diagrams and predicted against true de
 
 __all__ = [
     "plot_calibration",
+    "plot_calibration_curves",
     "plot_densities",
 ]
 
@@ -112,6 +113,61 @@ def plot_calibration(calibration: Mapping[str, Any], path: Path) -> None:
         title += f"\n{calibration['rows']} rows, {bins} bins"
     top.set_title(title)
 
+    fig.savefig(path, format="png", dpi=100)
+
+
+def plot_calibration_curves(
+    curves: Mapping[str, Mapping[str, Any]], path: Path, title: str = ""
+) -> None:
+    r"""Draws the reliability curves of several models on one log-log diagram (paper, Fig. 7)
+    and saves it as a PNG: each model's observed frequency against its mean predicted
+    probability per bucket with a hit, with binomial standard errors, around the diagonal.
+
+    Arguments:
+        curves: Per model name, its :func:`zoo.metrics.calibration` result.
+        path: The PNG file to write.
+        title: The figure's title.
+    """
+
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(7, 6), layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = fig.subplots()
+    lowest = 1.0
+    for name, curve in curves.items():
+        predicted = np.asarray(curve["predicted"], dtype=np.float64)
+        observed = np.asarray(curve["observed"], dtype=np.float64)
+        count = np.asarray(curve["count"], dtype=np.float64)
+        shown = (observed > 0) & (predicted > 0)
+        if not shown.any():
+            continue
+        se = np.sqrt(observed * (1 - observed) / count)[shown]
+        axes.errorbar(
+            predicted[shown],
+            observed[shown],
+            yerr=(np.minimum(se, 0.99 * observed[shown]), se),
+            fmt="o-",
+            markersize=4,
+            capsize=2,
+            label=f"{name} (ECE {curve['ece']:.3f}, floor {curve['ece_floor']:.3f})",
+        )
+        lowest = min(lowest, predicted[shown].min(), observed[shown].min())
+    axes.plot(
+        [lowest / 2, 1.5], [lowest / 2, 1.5], color="0.5", linestyle="--", label="calibrated"
+    )
+    axes.set(
+        xscale="log",
+        yscale="log",
+        xlabel="predicted bin probability",
+        ylabel="observed frequency",
+        xlim=(lowest / 2, 1.5),
+        ylim=(lowest / 2, 1.5),
+        title=title,
+    )
+    axes.grid(True, which="major", alpha=0.3)
+    axes.legend(loc="upper left", fontsize=8)
     fig.savefig(path, format="png", dpi=100)
 
 

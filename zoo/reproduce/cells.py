@@ -19,7 +19,7 @@ class Cell:
     Arguments:
         column: The dataset, a recipe in ``datasets/`` (``scalar-k1``, ``trn-synthetic``).
         name: The row, unique within the column: the family, or the family and what sets it
-            apart (``gmm-k3``, ``discretized-64``).
+            apart (``gmm-k3``, ``discretized-63``).
         family: The family id of :data:`zoo.models.FAMILIES`.
         training: The :class:`zoo.train.TrainConfig` settings that differ from its defaults.
         hyperparameters: The family's constructor options.
@@ -260,8 +260,10 @@ _IMAGE_K2 = (
 )
 
 # Table II on the TRN surfaces. The paper's gmm has 3 components and a background; 8 fit this
-# data better. Its discretized model has pixel bins (41 over the ±20.5 px window); 64 bins
-# (0.64 px) let an inlier, whose median error is 0.11 px, score below a fixed Gaussian.
+# data better. Its discretized model has pixel bins (41 over the ±20.5 px window), whose floor
+# is the fixed Gaussian's NLL (benchmarks/binned_reference.py); 63 bins (0.65 px) let an inlier,
+# whose median error is 0.11 px, score below it. The count is odd so that zero error is a bin's
+# centre: with 64 bins it is a corner, and an inlier's peak is split between four bins.
 _TRN = (
     Cell(
         "trn-synthetic",
@@ -306,11 +308,11 @@ _TRN = (
     ),
     Cell(
         "trn-synthetic",
-        "discretized-64",
+        "discretized-63",
         "discretized",
         {"max_epochs": 12},
-        {"width": 128, "depth": 3, "bins": 64},
-        note="0.64 px bins",
+        {"width": 128, "depth": 3, "bins": 63},
+        note="0.65 px bins",
     ),
     Cell(
         "trn-synthetic",

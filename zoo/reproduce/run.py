@@ -169,8 +169,26 @@ def reproduce(
     results.mkdir(parents=True, exist_ok=True)
     json_path, markdown_path = results / f"{name}.json", results / f"{name}.md"
     write_json(json_path, result)
-    markdown_path.write_text(table_markdown(result, command, machine))
+    figures = _calibration_figures(result, results)
+    markdown_path.write_text(table_markdown(result, command, machine, figures))
     return ReproduceResult(json_path, markdown_path, result)
+
+
+def _calibration_figures(result: dict[str, Any], results: Path) -> dict[str, str]:
+    r"""One reliability diagram per column of every model that has a calibration; the PNGs'
+    names by column."""
+    from zoo.plots import plot_calibration_curves
+
+    figures = {}
+    for column, data in result["columns"].items():
+        curves = {
+            row["name"]: row["calibration"] for row in data["rows"] if row.get("calibration")
+        }
+        if curves:
+            name = f"{result['table']}-{column}-calibration.png"
+            plot_calibration_curves(curves, results / name, f"{column}: probability calibration")
+            figures[column] = name
+    return figures
 
 
 def _task(

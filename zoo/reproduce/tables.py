@@ -79,6 +79,7 @@ def _row(
         "marginal_hellinger_floor": marginal.get("floor"),
         "ece": calibration.get("ece"),
         "ece_floor": calibration.get("ece_floor"),
+        "calibration": calibration or None,
         "epochs": record["epochs"],
         "train_seconds": record["train_seconds"],
         "paper": {
@@ -117,8 +118,11 @@ def _minutes(seconds: float) -> str:
     return f"{seconds / 60:.1f} min"
 
 
-def table_markdown(result: dict[str, Any], command: str, machine: dict[str, Any]) -> str:
-    r"""The table as Markdown: one section per column, the paper's values beside ours."""
+def table_markdown(
+    result: dict[str, Any], command: str, machine: dict[str, Any], figures: dict[str, str]
+) -> str:
+    r"""The table as Markdown: one section per column, the paper's values beside ours, and the
+    column's reliability diagram where ``figures`` names one."""
     lines = [
         f"# {result['title']} (paper's Table {'I' if result['table'] == 'table1' else 'II'})",
         "",
@@ -129,6 +133,11 @@ def table_markdown(result: dict[str, Any], command: str, machine: dict[str, Any]
     ]
     for column, data in result["columns"].items():
         lines += _column(column, data, result["table"])
+        if column in figures:
+            lines += [
+                f"![probability calibration of every model on {column}]({figures[column]})",
+                "",
+            ]
     return "\n".join(lines) + "\n"
 
 
