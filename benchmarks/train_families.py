@@ -36,30 +36,18 @@ from zoo.data import build_dataset, load_recipe
 from zoo.evaluate import evaluate_run
 from zoo.machine import describe_machine
 from zoo.models import FAMILIES
+from zoo.reproduce import TABLES
 from zoo.train import LOG, TrainConfig, TrainingDiverged, train
 
 RECIPES = Path(__file__).parent.parent / "datasets"
 
-# (family, K) -> (optimisation settings, family hyper-parameters). The epochs are what fits the
-# 15-minute budget (the discretized decoder at K = 2 costs about 50 s an epoch on one thread,
-# 29 s on two); the gmm runs its whole cosine schedule, which gave it a lower gap than stopping
-# early. Chosen on seed 0's validation NLL: at K = 1 a 64-wide gmm encoder beat 32 and 128 (by
-# less than the spread over seeds); at K = 2 a peak rate of 3e-3 beat 1e-3, as spline
-# couplings beat affine ones.
+# (family, K) -> (optimisation settings, family hyper-parameters): those of Table I's scalar
+# columns in zoo reproduce, where their choice is explained.
 SETTINGS: dict[tuple[str, int], tuple[dict[str, Any], dict[str, Any]]] = {
-    ("fixed-gaussian", 1): ({}, {}),
-    ("fixed-gaussian", 2): ({}, {}),
-    ("gaussian", 1): ({"max_epochs": 200}, {}),
-    ("gaussian", 2): ({"max_epochs": 200}, {}),
-    ("gmm", 1): ({"max_epochs": 300, "patience": 300}, {"components": 16, "width": 64}),
-    ("gmm", 2): (
-        {"max_epochs": 300, "patience": 300, "learning_rate": 3e-3},
-        {"components": 16},
-    ),
-    ("discretized", 1): ({"max_epochs": 100}, {}),
-    ("discretized", 2): ({"max_epochs": 25, "patience": 5}, {}),
-    ("flow", 1): ({"max_epochs": 150}, {}),
-    ("flow", 2): ({"max_epochs": 100, "learning_rate": 3e-3}, {"coupling": "spline"}),
+    (cell.family, K): (cell.training, cell.hyperparameters)
+    for K, column in ((1, "scalar-k1"), (2, "scalar-k2"))
+    for cell in TABLES["table1"].cells
+    if cell.column == column
 }
 
 

@@ -126,9 +126,12 @@ PAPER: dict[str, dict[str, dict[str, tuple[float | None, float | None]]]] = {
     },
 }
 
-# Settings per column, found by benchmarks/train_families.py (scalar-k1, scalar-k2) and by the
-# quick runs measured for the other columns: the epochs fit one core in under half an hour a
-# cell; the gmm runs its whole cosine schedule where that gave a lower gap than stopping early.
+# Settings per column. The scalar ones are benchmarks/train_families.py's, chosen on seed 0's
+# validation NLL: at K = 1 a 64-wide gmm encoder beat 32 and 128 (by less than the spread over
+# seeds); at K = 2 a peak rate of 3e-3 beat 1e-3, as spline couplings beat affine ones; the gmm
+# runs its whole cosine schedule, which gave it a lower gap than stopping early. The others
+# start from the quick runs measured for their columns (param-k2's gmm overfits after about 40
+# epochs, so it runs 30) and fit one core in under half an hour a cell.
 _SCALAR_K1 = (
     Cell("scalar-k1", "fixed-gaussian", "fixed-gaussian"),
     Cell("scalar-k1", "gaussian", "gaussian", {"max_epochs": 200}, paper_row="gaussian"),
