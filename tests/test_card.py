@@ -88,6 +88,12 @@ def test_bad_input_is_one_line_and_exit_2(built, tmp_path, capsys):
         model_card(gmm.manifest["run"]["folder"], flow.folder)
     with pytest.raises(InputError, match="is not an export folder"):
         model_card(gmm.manifest["run"]["folder"], tmp_path)
+    unfinished = tmp_path / "unfinished"
+    shutil.copytree(gmm.manifest["run"]["folder"], unfinished)
+    state = json.loads((unfinished / "last.json").read_text())
+    (unfinished / "last.json").write_text(json.dumps({**state, "epoch": 1, "stale_epochs": 0}))
+    assert run(["card", str(unfinished), "--out", str(tmp_path / "card.md")]) == 2
+    assert "has not finished training" in capsys.readouterr().err
     assert run(["card", str(tmp_path), "--out", str(tmp_path / "card.md")]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("error: ") and "\n" not in err

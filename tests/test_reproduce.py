@@ -5,6 +5,7 @@ import json
 import numpy as np
 import pytest
 
+from zoo.catalogue import catalogue
 from zoo.cli import run
 from zoo.errors import InputError
 from zoo.reproduce import PAPER, TABLES, reproduce, select_cells
@@ -59,6 +60,10 @@ def test_quick_writes_the_table_beside_the_paper_cards_and_exports(quick):
         assert len(np.load(folder / LOG_PROB)) == QUICK_SPLITS["test"]
     markdown = result.markdown.read_text()
     assert "| gmm |" in markdown and "0.314" in markdown
+    # zoo models finds the exports in the cells' folders, with their card's NLL
+    listed = {row["model_id"]: row for row in catalogue(root)}
+    assert set(listed) == {f"{name}.param-k1" for name in ROWS}
+    assert listed["gmm.param-k1"]["nll"] == pytest.approx(gmm["nll"], abs=1e-3)
     figure = root / "results" / "table1-param-k1-calibration.png"
     assert figure.read_bytes().startswith(b"\x89PNG") and figure.name in markdown
 

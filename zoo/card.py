@@ -20,7 +20,7 @@ import struct
 from pathlib import Path
 from typing import Any
 
-from zoo.checkpoint import MODEL, load_config
+from zoo.checkpoint import MODEL, load_config, training_finished
 from zoo.errors import InputError
 from zoo.evaluate import METRICS
 from zoo.files import partial_path
@@ -126,10 +126,15 @@ def model_card(run: Path, export: Path | None = None) -> str:
         export: The run's export folder, for its graphs and ``zoo bench`` speed.
 
     Raises:
-        InputError: ``run`` is not a trained run, or ``export`` is not this run's export.
+        InputError: ``run`` is not a trained run, its training has not finished, or ``export``
+            is not this run's export.
     """
     run = Path(run)
     config = load_config(run)
+    if not training_finished(run):
+        raise InputError(
+            f"{run} has not finished training; continue it with zoo train --resume --out {run}"
+        )
     model_id, family = config["model_id"], config["family"]
     dataset = config["dataset"]["identifier"]
     metrics = _read_json(run / METRICS)

@@ -51,7 +51,8 @@ def _entry(folder: Path) -> dict[str, Any] | None:
 
 
 def catalogue(root: Path) -> list[dict[str, Any]]:
-    r"""The export folders directly under ``root`` (or ``root`` itself), sorted by model id.
+    r"""The export folders under ``root``, at any depth (``zoo reproduce`` puts each in its
+    cell's folder), or ``root`` itself; sorted by model id.
 
     Raises:
         InputError: ``root`` is not a folder.
@@ -59,8 +60,7 @@ def catalogue(root: Path) -> list[dict[str, Any]]:
     root = Path(root)
     if not root.is_dir():
         raise InputError(f"{root} is not a folder")
-    folders = [root] if (root / MANIFEST).exists() else sorted(root.iterdir())
-    rows = [row for folder in folders if folder.is_dir() and (row := _entry(folder))]
+    rows = [row for manifest in sorted(root.rglob(MANIFEST)) if (row := _entry(manifest.parent))]
     return sorted(rows, key=lambda row: row["model_id"])
 
 

@@ -13,6 +13,7 @@ __all__ = [
     "load_state",
     "save_model",
     "save_state",
+    "training_finished",
 ]
 
 import json
@@ -103,6 +104,21 @@ def load_config(folder: Path) -> dict[str, Any]:
     if not isinstance(config, dict) or config.get("format") != CHECKPOINT_FORMAT:
         raise InputError(f"{path} is not an aleatoric-zoo run configuration")
     return config
+
+
+def training_finished(folder: Path) -> bool:
+    r"""Whether a run folder's training reached its end: the last epoch of its schedule or an
+    early stop (a non-finite loss stops a run before either). A family with nothing to train is
+    finished once it is fitted."""
+    folder = Path(folder)
+    training = load_config(folder)["training"]
+    try:
+        state = json.loads((folder / LAST_STATE).read_text())
+    except (OSError, ValueError):
+        return (folder / MODEL).exists() and not (folder / "last.safetensors").exists()
+    return (
+        state["epoch"] >= training["max_epochs"] or state["stale_epochs"] >= training["patience"]
+    )
 
 
 def build_model(config: dict[str, Any]) -> DensityModel:

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 import zoo
-from zoo.checkpoint import CONFIG, LAST_STATE
+from zoo.checkpoint import CONFIG, training_finished
 from zoo.errors import InputError
 from zoo.files import write_json
 from zoo.reproduce.cells import Cell
@@ -121,7 +121,7 @@ def _train(task: CellTask) -> dict[str, Any]:
                 f"{folder} holds a run of other settings, data or code version than cell "
                 f"{task.cell.model_id}; move it away to train the cell again"
             )
-        if _finished(folder, config):
+        if training_finished(folder):
             return _trained(folder)
         resume = True
     train(
@@ -150,15 +150,6 @@ def _same_run(folder: Path, task: CellTask, config: Any) -> bool:
         and training == dataclasses.asdict(config)
         and all(hyperparameters.get(k) == v for k, v in task.cell.hyperparameters.items())
     )
-
-
-def _finished(folder: Path, config: Any) -> bool:
-    r"""Whether a run reached its end: the last epoch of its schedule, or an early stop. A
-    family with nothing to train is finished once it is fitted."""
-    state = _read(folder / LAST_STATE)
-    if state is None:
-        return (folder / "model.safetensors").exists()
-    return state["epoch"] >= config.max_epochs or state["stale_epochs"] >= config.patience
 
 
 def _trained(folder: Path) -> dict[str, Any]:
