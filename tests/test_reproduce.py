@@ -1,5 +1,6 @@
 """zoo reproduce: the path from recipe to table, its resumption, and its bad input."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -7,10 +8,11 @@ import pytest
 
 from zoo.catalogue import catalogue
 from zoo.cli import run
+from zoo.data import build_dataset
 from zoo.errors import InputError
 from zoo.reproduce import PAPER, TABLES, reproduce, select_cells
 from zoo.reproduce.cell import LOG_PROB, RECORD
-from zoo.reproduce.run import QUICK_SPLITS
+from zoo.reproduce.run import QUICK_SPLITS, _recipe
 
 ROWS = ["fixed-gaussian", "gmm"]
 
@@ -115,3 +117,16 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys, argv, message):
     err = capsys.readouterr().err
     assert message in err and err.count("\n") == 1
     assert not any(tmp_path.iterdir())
+
+
+def test_a_root_holding_another_recipe_under_the_same_name_is_refused(tmp_path):
+    other = dataclasses.replace(_recipe("param-k1", quick=True), seed=1)
+    build_dataset(other, root=tmp_path / "datasets", progress=False)
+    manifest = (tmp_path / "datasets" / other.name / other.version / "manifest.json").read_bytes()
+    with pytest.raises(InputError, match="different recipe"):
+        reproduce("table1", root=tmp_path, columns=["param-k1"], rows=["gmm"], quick=True)
+    # nothing of the earlier build is lost, and no cell was started
+    assert (
+        tmp_path / "datasets" / other.name / other.version / "manifest.json"
+    ).read_bytes() == manifest
+    assert not (tmp_path / "param-k1").exists()
