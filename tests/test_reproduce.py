@@ -12,7 +12,7 @@ from zoo.data import build_dataset
 from zoo.errors import InputError
 from zoo.reproduce import PAPER, TABLES, reproduce, select_cells
 from zoo.reproduce.cell import LOG_PROB, RECORD
-from zoo.reproduce.run import QUICK_SPLITS, _recipe
+from zoo.reproduce.run import QUICK_SPLITS, column_recipe
 
 ROWS = ["fixed-gaussian", "gmm"]
 
@@ -120,7 +120,7 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys, argv, message):
 
 
 def test_a_root_holding_another_recipe_under_the_same_name_is_refused(tmp_path):
-    other = dataclasses.replace(_recipe("param-k1", quick=True), seed=1)
+    other = dataclasses.replace(column_recipe("param-k1", quick=True), seed=1)
     build_dataset(other, root=tmp_path / "datasets", progress=False)
     manifest = (tmp_path / "datasets" / other.name / other.version / "manifest.json").read_bytes()
     with pytest.raises(InputError, match="different recipe"):

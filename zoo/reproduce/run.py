@@ -4,6 +4,7 @@ the table beside the paper's values."""
 __all__ = [
     "QUICK_SPLITS",
     "ReproduceResult",
+    "column_recipe",
     "reproduce",
     "select_cells",
 ]
@@ -69,7 +70,9 @@ def select_cells(table: Table, columns: list[str] | None, rows: list[str] | None
     ]
 
 
-def _recipe(column: str, quick: bool) -> Recipe:
+def column_recipe(column: str, quick: bool) -> Recipe:
+    r"""The committed recipe of a column's dataset; with ``quick``, its tiny variant
+    ``<name>-quick`` of :data:`QUICK_SPLITS`."""
     recipe = load_recipe(RECIPES / f"{column}.toml")
     if not quick:
         return recipe
@@ -132,7 +135,7 @@ def reproduce(
     start = time.perf_counter()
     built = {}
     for column in table.columns:
-        recipe = _recipe(column, quick)
+        recipe = column_recipe(column, quick)
         folder = data_root / recipe.name / recipe.version
         if any(cell.column == column for cell in selected):
             dataset_cards = None if quick else Path("cards/datasets")
