@@ -131,6 +131,8 @@ def table_markdown(
         "`cards/models/<row>.<column>.md`.",
         "",
     ]
+    if result["table"] == "table1":
+        lines += _overview(result)
     for column, data in result["columns"].items():
         lines += _column(column, data, result["table"])
         if column in figures:
@@ -139,6 +141,38 @@ def table_markdown(
                 "",
             ]
     return "\n".join(lines) + "\n"
+
+
+def _overview(result: dict[str, Any]) -> list[str]:
+    r"""Table I at a glance: each family's paired gap to the truth ± SE per column, the paper's
+    gap (its NLL minus its perfect reference) in brackets, the best measured gap in bold."""
+    columns = result["columns"]
+    names = list(dict.fromkeys(row["name"] for data in columns.values() for row in data["rows"]))
+    lines = [
+        "NLL − true NLL (nats, paired, test split) ± SE; [the paper's NLL − its reference]:",
+        "",
+        "| model | " + " | ".join(columns) + " |",
+        "|---|" + "---|" * len(columns),
+    ]
+    best = {
+        column: min((r["gap"] for r in data["rows"] if r["gap"] is not None), default=None)
+        for column, data in columns.items()
+    }
+    for name in names:
+        cells = []
+        for column, data in columns.items():
+            row = next((r for r in data["rows"] if r["name"] == name), None)
+            if row is None:
+                cells.append("—")
+                continue
+            text = _value(row["gap"], row["gap_se"])
+            if row["gap"] is not None and row["gap"] == best[column]:
+                text = f"**{text}**"
+            if row["paper"]["gap"] is not None:
+                text += f" [{row['paper']['gap']:.3f}]"
+            cells.append(text)
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return [*lines, ""]
 
 
 def _column(column: str, data: dict[str, Any], table: str) -> list[str]:
