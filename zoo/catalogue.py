@@ -70,7 +70,10 @@ def catalogue_table(rows: list[dict[str, Any]], root: Path) -> Any:
 
     table = Table(title=f"{len(rows)} exported models under {root}")
     for column in ("model", "family", "dataset", "K", "condition", "test NLL", "log_prob µs"):
-        table.add_column(column, justify="right" if column in ("K", "test NLL") else "left")
+        # Ids fold rather than end in an ellipsis: a list of models is read to find one.
+        table.add_column(
+            column, justify="right" if column in ("K", "test NLL") else "left", overflow="fold"
+        )
     for row in rows:
         table.add_row(
             row["model_id"],
