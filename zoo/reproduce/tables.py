@@ -126,8 +126,10 @@ def table_markdown(
     lines = [
         f"# {result['title']} (paper's Table {'I' if result['table'] == 'table1' else 'II'})",
         "",
-        f"Written by `{command}` on {machine['cpu']} ({machine['cores']} cores), one thread per "
-        "training; every number is read from the cells' run folders. Each model card is in "
+        f"Written by `zoo reproduce {result['table']}` on {machine['cpu']} "
+        f"({machine['cores']} cores), one thread per training, this file by its last run "
+        f"(`{command}`); it holds every finished cell of the table, whichever run trained it, "
+        "and every number is read from the cells' run folders. Each model card is in "
         "`cards/models/<row>.<column>.md`.",
         "",
     ]
