@@ -33,7 +33,7 @@ def test_grid_log_prob_agrees_with_log_prob(family, K):
 
 
 @pytest.mark.parametrize("family", list(FAMILIES))
-@pytest.mark.parametrize("K", [1, 2])
+@pytest.mark.parametrize("K", [1, 2, 3])
 def test_set_log_prob_agrees_with_log_prob(family, K):
     model = _perturbed(family, K, seed=1)
     x = torch.randn(5, 3, dtype=torch.float64)
@@ -55,3 +55,15 @@ def test_encoded_set_log_prob_is_set_log_prob_of_the_encoding(family):
     assert h.shape == (4, model.features)
     rows = model.log_prob(x.repeat_interleave(6, 0), eps.reshape(24, 2)).reshape(4, 6)
     torch.testing.assert_close(model.encoded_set_log_prob(h, eps), rows, rtol=1e-10, atol=1e-10)
+
+
+def test_gmm_residual_sets_stay_accurate_in_float32_far_from_the_mixture():
+    # At K = 6 the monomials of a residual a hundred scales away cancel in float32 (relative
+    # error 7e-4 here); the whitened form the family uses there stays near 1e-5.
+    model = _perturbed("gmm", 6, seed=3)
+    torch.manual_seed(0)
+    x = torch.randn(3, 3, dtype=torch.float64)
+    eps = 100 * torch.randn(3, 5, 6, dtype=torch.float64) + 0.5
+    exact = model.log_prob(x.repeat_interleave(5, 0), eps.reshape(15, 6)).reshape(3, 5)
+    single = model.float().set_log_prob(x.float(), eps.float()).double()
+    torch.testing.assert_close(single, exact, rtol=1e-4, atol=0)

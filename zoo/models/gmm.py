@@ -1,6 +1,6 @@
 r"""Conditional Gaussian mixture with LDL covariances and an optional uniform background."""
 
-__all__ = ["GaussianMixture", "LDLMixture"]
+__all__ = ["MONOMIAL_MAX_K", "GaussianMixture", "LDLMixture"]
 
 import math
 from typing import Any
@@ -21,6 +21,9 @@ from zoo.models.ldl import (
     quadratic_features,
     unit_lower,
 )
+
+MONOMIAL_MAX_K = 2
+r"""The largest :math:`K` at which residual sets are scored as a product of monomials."""
 
 
 class LDLMixture(DensityModel):
@@ -76,7 +79,15 @@ class LDLMixture(DensityModel):
     def encoded_set_log_prob(self, h: Tensor, eps: Tensor) -> Tensor:
         r"""Each Gaussian's log density is linear in the monomials of the standardised
         residual (:func:`~zoo.models.ldl.ldl_quadratic`), so a condition's :math:`G` residuals
-        under its :math:`N` Gaussians are one matrix product :math:`(G, F) \times (F, N)`."""
+        under its :math:`N` Gaussians are one matrix product :math:`(G, F) \times (F, N)`.
+
+        Beyond :data:`MONOMIAL_MAX_K` the residual is whitened per Gaussian instead: the
+        monomials' terms cancel, and their float32 error grows with their number (at
+        :math:`K = 6`, 28 monomials, an exported graph was 30 times less accurate than the
+        whitened form on residuals far from the mixture)."""
+        if self.K > MONOMIAL_MAX_K:
+            parameters = (t.unsqueeze(1) for t in self.encoded_mixture(h))
+            return self._log_density(*parameters, eps)
         log_weight, mean, lower_raw, log_d = self.encoded_mixture(h)
         N = mean.shape[-2]
         coefficients = -0.5 * ldl_quadratic(mean, lower_raw, log_d)
