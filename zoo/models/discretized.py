@@ -202,7 +202,10 @@ class Discretized(DensityModel):
         the slice chosen so far that ``u`` exceeds: the bin of a flat compare-and-count over
         all :math:`N^K` bins, in :math:`O(K N)` memory per sample instead of :math:`O(N^K)`.
         """
-        probs, N = self.bin_probs(x), self.bins
+        # Cumulative sums in float64: in float32 over thousands of bins their rounding
+        # reaches 1e-4 and differs between runtimes, which then pick neighbouring bins.
+        probs, N = self.bin_probs(x).double(), self.bins
+        u = u.double()
         prefix = torch.zeros_like(u, dtype=torch.long)  # the row-major bin of n_1 .. n_k
         below = torch.zeros_like(u)  # the probability of all bins before that slice
         picks = []
@@ -215,4 +218,4 @@ class Discretized(DensityModel):
             below = (cdf - row).gather(-1, pick.unsqueeze(-1)).squeeze(-1)
             prefix = prefix * N + pick
             picks.append(pick)
-        return self.lower + (torch.stack(picks, dim=-1) + v) * self.bin_width
+        return self.lower + (torch.stack(picks, dim=-1).to(v.dtype) + v) * self.bin_width
