@@ -31,7 +31,7 @@ from rich.console import Console
 from rich.progress import Progress
 from rich.table import Table
 
-from zoo.checkpoint import CONFIG, LAST_STATE
+from zoo.checkpoint import CONFIG, training_finished
 from zoo.data import build_dataset, load_recipe
 from zoo.evaluate import evaluate_run
 from zoo.machine import describe_machine
@@ -99,12 +99,9 @@ def finished(run: Path, config: TrainConfig) -> bool:
     r"""Whether a run folder holds a training with ``config`` that reached its end: the last
     epoch of its schedule, or an early stop. A non-finite loss stops a run before either."""
     training = json.loads((run / CONFIG).read_text())["training"]
-    state = json.loads((run / LAST_STATE).read_text())
     settings = dataclasses.asdict(config)
     same = {key: training.get(key) for key in settings} == settings
-    return same and (
-        state["epoch"] >= config.max_epochs or state["stale_epochs"] >= config.patience
-    )
+    return same and training_finished(run)
 
 
 def main() -> None:

@@ -10,9 +10,10 @@ from typing import Any
 
 import numpy as np
 
+from zoo.metrics.calibration import _sampled
 from zoo.metrics.grid import _DEFAULTS, MAX_ROWS, Grid, GridLogProbFn, LogProbFn, _blocks, _call
 from zoo.metrics.nll import nll_by_label, nll_summary
-from zoo.metrics.sampled import DEFAULT_SAMPLES, SampleFn, sampled_pass
+from zoo.metrics.sampled import DEFAULT_SAMPLES, SampleFn
 from zoo.metrics.sweep import _check_rows, _grid_pass, _on_grid, _rows
 
 
@@ -99,7 +100,7 @@ def evaluate(
 
     parts: dict[str, Any] = {"hellinger": None, "marginal_hellinger": None, "calibration": None}
     if K in _DEFAULTS:
-        fine, coarse, h_rows, c_rows = _DEFAULTS[K]
+        fine, _, h_rows, _ = _DEFAULTS[K]
         if truth is not None:
             grid = Grid.over(bounds, bins or fine)
             parts |= _grid_pass(
@@ -111,14 +112,16 @@ def evaluate(
                 max_rows=max_rows,
             )
         if sample_fn is not None:
-            parts |= sampled_pass(
+            parts |= _sampled(
                 sample_fn,
                 condition,
                 residual,
-                Grid.over(bounds, calibration_bins or coarse),
-                _rows(calibration_rows, c_rows, len(residual)),
+                bounds,
+                calibration_bins,
+                calibration_rows,
                 samples,
                 edges,
+                seed=0,
             )
 
     lower, upper = (np.asarray(b, dtype=np.float64).reshape(-1) for b in bounds)
