@@ -48,6 +48,7 @@ CASES = {
     "flow-spline": ("k2", "flow", {**SMALL, "transforms": 2, "hidden": 16, "coupling": "spline"}),
     "flow-k1": ("k1", "flow", {**SMALL, "transforms": 2, "bins": 8}),
     "gmm-image": ("image", "gmm", {**SMALL, "components": 2}),
+    "sged-mixture": ("k2", "sged-mixture", {**SMALL, "components": 2, "background": True}),
 }
 COMMON = {"log_prob", "grid_log_prob", "set_log_prob", "encode", "encoded_set_log_prob", "sample"}
 GRAPHS = {
@@ -56,6 +57,7 @@ GRAPHS = {
     "gmm": COMMON | {"params"},
     "discretized": COMMON | {"bin_probs"},
     "flow": COMMON,
+    "sged-mixture": (COMMON - {"sample"}) | {"params"},
 }
 FAST = TrainConfig(max_epochs=2, batch_size=200, learning_rate=3e-3, warmup_epochs=1)
 

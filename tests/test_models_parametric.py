@@ -5,6 +5,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from densities import cell_masses, chi_square_pvalue
 from scipy import stats
 from scipy.special import logsumexp
 
@@ -16,8 +17,6 @@ from zoo.models.gmm import GaussianMixture
 # Bounds on multiples of the integration cells, so the midpoint rule integrates the background
 # exactly.
 LOWER, UPPER = (-3.0, -2.5, -2.0), (4.0, 3.5, 2.5)
-BOX, CELL = 12.0, {1: 0.05, 2: 0.1}
-BIN = {1: 0.5, 2: 1.0}
 
 MODELS = {
     "gaussian": lambda spec: Gaussian(spec, width=16, depth=2),
@@ -62,42 +61,12 @@ def conditions(model, batch, seed=1):
     return 2.0 + 3.0 * torch.randn(shape, generator=generator, dtype=torch.float64)
 
 
-def cell_masses(model, x):
-    r"""Probability masses :math:`(B, n, ..., n)` of the integration cells, by the midpoint
-    rule, and the cell width."""
-    K, h = model.K, CELL[model.K]
-    centres = torch.arange(-BOX + h / 2, BOX, h, dtype=torch.float64)
-    grid = torch.stack(torch.meshgrid(*[centres] * K, indexing="ij"), -1).reshape(-1, K)
-    masses = []
-    with torch.no_grad():
-        for row in x:
-            log_p = model.log_prob(row.expand(len(grid), *row.shape), grid)
-            masses.append((log_p.exp() * h**K).reshape([len(centres)] * K))
-    return torch.stack(masses).numpy()
-
-
 @pytest.mark.parametrize("K", [1, 2])
 @pytest.mark.parametrize("name", MODELS)
 def test_density_integrates_to_one(name, K):
     model = make_model(name, K)
     masses = cell_masses(model, conditions(model, 3))
     np.testing.assert_allclose(masses.reshape(3, -1).sum(-1), 1.0, rtol=0, atol=1e-8)
-
-
-def chi_square_pvalue(samples, masses, K):
-    r"""Pearson's test of samples :math:`(n, K)` against cell masses merged into bins; bins
-    expecting fewer than 5 samples are pooled with the mass outside the box."""
-    factor = round(BIN[K] / CELL[K])
-    bins = masses.reshape(*[masses.shape[0] // factor, factor] * K).sum(tuple(range(1, 2 * K, 2)))
-    edges = np.arange(-BOX, BOX + BIN[K] / 2, BIN[K])
-    counts, _ = np.histogramdd(samples, bins=[edges] * K)
-    expected = len(samples) * bins.ravel()
-    counts = counts.ravel()
-    keep = expected >= 5
-    observed = np.append(counts[keep], len(samples) - counts[keep].sum())
-    expected = np.append(expected[keep], len(samples) - expected[keep].sum())
-    chi2 = ((observed - expected) ** 2 / np.maximum(expected, 1e-12)).sum()
-    return stats.chi2.sf(chi2, len(observed) - 1)
 
 
 @pytest.mark.parametrize("K", [1, 2])

@@ -10,10 +10,12 @@ import numpy as np
 import pytest
 import torch
 from export_cases import CASES, exports
+from scipy import stats
 
 from zoo.checkpoint import load_model
 from zoo.data import Dataset
 from zoo.errors import ChecksumError, InputError
+from zoo.export.wrappers import PARAMS
 from zoo.runtime import DensityModel, check_manifest, timings
 
 
@@ -75,7 +77,7 @@ def test_family_outputs_equal_torch(built, case):
         with torch.no_grad():
             want = network.params(tx)
         got = runtime.params(x)
-        assert list(got) == ["weight", "mean", "covariance", "lower", "diagonal", "background"]
+        assert list(got) == list(PARAMS["sged" if CASES[case][1] == "sged-mixture" else "ldl"])
         for name, value in got.items():
             _close(value, want[name].numpy())
         total = got["weight"].sum(-1) + got["background"]
@@ -89,7 +91,10 @@ def test_family_outputs_equal_torch(built, case):
     assert ("params" in runtime.graphs) == hasattr(network, "params")
 
 
-@pytest.mark.parametrize("case", list(CASES))
+NOISE_SAMPLED = [case for case, (_, family, _) in CASES.items() if family != "sged-mixture"]
+
+
+@pytest.mark.parametrize("case", NOISE_SAMPLED)
 def test_runtime_samples_equal_torch_samples_given_the_same_noise(built, case):
     runtime, network, x, _ = _pair(built, case)
     noise = runtime.noise(len(x), 7, seed=3)
@@ -105,6 +110,28 @@ def test_runtime_samples_equal_torch_samples_given_the_same_noise(built, case):
     assert not np.array_equal(samples, runtime.sample(x, 5, seed=12))
     rng = np.random.default_rng(11)
     np.testing.assert_array_equal(samples, runtime.sample(x, 5, seed=rng))
+
+
+def test_sged_mixture_samples_from_params_like_torch(built):
+    # No sample graph: numpy draws from params.onnx, which must agree with the torch sampler in
+    # distribution, be seeded like every runtime sampler, and take no noise.
+    runtime, network, x, _ = _pair(built, "sged-mixture")
+    assert "sample" not in runtime.graphs and runtime.can_sample
+    x = x[:2]
+    ours = runtime.sample(x, 4000, seed=0)
+    assert ours.shape == (2, 4000, 2) and ours.dtype == np.float32
+    np.testing.assert_array_equal(ours, runtime.sample(x, 4000, seed=0))
+    theirs = network.sample(torch.from_numpy(x), 4000, torch.Generator().manual_seed(0)).numpy()
+    for row in range(2):
+        for axis in range(2):
+            assert stats.ks_2samp(ours[row, :, axis], theirs[row, :, axis]).pvalue > 1e-3
+        # A direction mixing both axes, which per-axis tests would miss.
+        mixed = ours[row].sum(-1), theirs[row].sum(-1)
+        assert stats.ks_2samp(*mixed).pvalue > 1e-3
+    with pytest.raises(InputError, match="no sample graph to take noise"):
+        runtime.noise(2, 3)
+    with pytest.raises(InputError, match="n must be a positive integer"):
+        runtime.sample(x, 0)
 
 
 def test_noise_distributions(built):

@@ -40,8 +40,8 @@ TARGETS = {
     "speedup_batch1": 3.0,
     "trn_frame_ms": 20.0,
 }
-r"""Batch-1 ``log_prob`` latency of the gaussian, gmm and flow families on vector conditions
-(µs), onnxruntime's speed-up over torch eager at batch 1, and the TRN frame (ms)."""
+r"""Batch-1 ``log_prob`` latency of the gaussian, gmm, sged-mixture and flow families on vector
+conditions (µs), onnxruntime's speed-up over torch eager at batch 1, and the TRN frame (ms)."""
 
 
 def _torch_model(manifest: dict[str, Any]) -> tuple[Any, str]:
@@ -208,7 +208,7 @@ def _measure(
     rng = np.random.default_rng(2025)
     graphs = []
     for graph in ("log_prob", "sample", "params", "bin_probs"):
-        if graph not in model.graphs:
+        if graph not in model.graphs and not (graph == "sample" and model.can_sample):
             continue
         row: dict[str, Any] = {"graph": graph}
         for batch in BATCHES:
@@ -258,7 +258,8 @@ def _targets(results: dict[str, Any]) -> list[dict[str, Any]]:
     targets = []
     log_prob = next(row for row in results["graphs"] if row["graph"] == "log_prob")
     applies = (
-        results["family"] in ("gaussian", "gmm", "flow") and len(results["condition_shape"]) == 1
+        results["family"] in ("gaussian", "gmm", "sged-mixture", "flow")
+        and len(results["condition_shape"]) == 1
     )
     value = log_prob["batch1"]["onnxruntime"]["median_us"]
     targets.append(

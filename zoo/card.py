@@ -40,6 +40,9 @@ _FAMILY_TEXT = {
     "optional uniform background over the residual bounds",
     "discretized": "a categorical distribution over a grid of bins on the residual bounds, its "
     "logits from a sub-pixel convolutional decoder",
+    "sged-mixture": "a mixture density network of multivariate skewed generalised error "
+    "distributions, each with its own location, scales, rotation, skews and shape p, softmax "
+    "weights and an optional uniform background over the residual bounds",
     "flow": "a conditional normalising flow (RealNVP affine or rational-quadratic spline "
     "couplings; stacked monotone splines at K = 1)",
 }

@@ -104,7 +104,9 @@ def data_show(
 @app.command("train")
 def train_command(
     dataset: DatasetArgument,
-    family: Annotated[str, typer.Option(help="fixed-gaussian, gaussian, gmm, discretized, flow.")],
+    family: Annotated[
+        str, typer.Option(help="fixed-gaussian, gaussian, gmm, sged-mixture, discretized, flow.")
+    ],
     out: Annotated[Path | None, typer.Option(help="Run folder [runs/<model-id>].")] = None,
     max_epochs: Annotated[int, typer.Option(help="Epochs at most.")] = 100,
     seed: Annotated[int, typer.Option(help="Seed of weights and shuffles.")] = 0,
@@ -116,9 +118,12 @@ def train_command(
     ] = 20,
     width: Annotated[int | None, typer.Option(help="Encoder width.")] = None,
     depth: Annotated[int | None, typer.Option(help="Encoder depth.")] = None,
-    components: Annotated[int | None, typer.Option(help="gmm: Gaussian components.")] = None,
+    components: Annotated[
+        int | None, typer.Option(help="gmm, sged-mixture: mixture components.")
+    ] = None,
     background: Annotated[
-        bool | None, typer.Option(help="gmm, fixed-gaussian: uniform background term.")
+        bool | None,
+        typer.Option(help="gmm, sged-mixture, fixed-gaussian: uniform background term."),
     ] = None,
     bins: Annotated[
         int | None, typer.Option(help="discretized, flow: bins per dimension.")

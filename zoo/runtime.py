@@ -7,7 +7,10 @@ float32, finiteness) before they reach a graph, with one clear :class:`~zoo.erro
 
 Sampling draws the family's noise with numpy and feeds it to ``sample.onnx``: the runtime's
 samples equal the torch model's for the same noise (:meth:`DensityModel.sample_from_noise`),
-not for the same seed, since numpy and torch draw different streams.
+not for the same seed, since numpy and torch draw different streams. The MV-SGED mixture has
+no ``sample`` graph (its Gamma variates' shapes depend on the condition): the runtime samples
+it exactly from ``params.onnx`` with :class:`zoo.sim.MMSGED`, and its samples agree with the
+torch model's in distribution only.
 
 Example:
     >>> model = DensityModel.load("export/gmm.quickstart")  # doctest: +SKIP
@@ -161,6 +164,8 @@ class DensityModel:
         self.upper = np.asarray(manifest["bounds"]["upper"], dtype=np.float32)
         # "bounds" where the density is zero outside the residual bounds, else "real".
         self.support: str = manifest.get("support", "real")
+        # The families sampled in numpy from their params graph rather than by a sample graph.
+        self.samples_from_params = self.family == "sged-mixture" and "params" in sessions
         self.noise_spec: list[dict[str, Any]] = (
             manifest["graphs"].get("sample", {}).get("noise", [])
         )
@@ -319,10 +324,8 @@ class DensityModel:
         :func:`numpy.random.default_rng` in the order, shapes and distributions of the
         manifest (those of the torch model's ``noise``)."""
         if not self.noise_spec:
-            raise InputError(f"the {self.family} export has no sample graph")
-        for value, what in ((batch, "batch"), (n, "n")):
-            if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
-                raise InputError(f"{what} must be a positive integer, got {value!r}")
+            raise InputError(f"the {self.family} export has no sample graph to take noise")
+        _check_counts(batch, n)
         rng = np.random.default_rng(seed)
         sizes = {"batch": int(batch), "samples": int(n)}
         noise = []
@@ -337,6 +340,8 @@ class DensityModel:
     def sample_from_noise(self, x: Any, *noise: Any) -> np.ndarray:
         r"""Samples :math:`(B, n, K)` from conditions and given noise (as :meth:`noise` draws
         it); equal to the torch model's ``sample_from_noise`` on the same arrays."""
+        if not self.noise_spec:
+            raise InputError(f"the {self.family} export has no sample graph to take noise")
         x = self._condition(x)
         if len(noise) != len(self.noise_spec):
             names = ", ".join(spec["name"] for spec in self.noise_spec)
@@ -360,13 +365,25 @@ class DensityModel:
         ``numpy.random.default_rng(seed)``; pass a :class:`numpy.random.Generator` rather than
         an integer in a loop, since seeding a generator takes longer than a batch-1 sample."""
         x = self._condition(x)
+        if self.samples_from_params:
+            _check_counts(len(x), n)
+            return _sample_sged_mixture(
+                self.params(x), int(n), self.lower, self.upper, np.random.default_rng(seed)
+            )
         return self._sample(x, self.noise(len(x), n, seed))
 
+    @property
+    def can_sample(self) -> bool:
+        r"""Whether :meth:`sample` works: by a sample graph or from the params graph."""
+        return "sample" in self.sessions or self.samples_from_params
+
     def params(self, x: Any) -> dict[str, np.ndarray]:
-        r"""The Gaussian families' mixture in raw units: ``weight`` :math:`(B, N)`, ``mean``
-        :math:`(B, N, K)`, ``covariance``, ``lower`` (:math:`L`) :math:`(B, N, K, K)`,
+        r"""The mixture families' components in raw units and the ``background`` weight
+        :math:`(B,)`. The Gaussian families give ``weight`` :math:`(B, N)`, ``mean``
+        :math:`(B, N, K)`, ``covariance``, ``lower`` (:math:`L`) :math:`(B, N, K, K)` and
         ``diagonal`` (:math:`d`, with :math:`\Sigma = L \operatorname{diag}(d) L^\top`)
-        :math:`(B, N, K)` and the ``background`` weight :math:`(B,)`."""
+        :math:`(B, N, K)`; the MV-SGED mixture ``weight``, ``loc``, ``scale``, ``skew``,
+        ``kurtosis`` and ``rotation``, the arguments of :class:`zoo.sim.MMSGED`."""
         outputs = self._run("params", {"condition": self._condition(x)})
         names = [output["name"] for output in self.manifest["graphs"]["params"]["outputs"]]
         return dict(zip(names, outputs, strict=True))
@@ -375,3 +392,38 @@ class DensityModel:
         r"""The discretized family's bin probabilities :math:`(B, N, \dots, N)` over the
         bounds, row-major."""
         return self._run("bin_probs", {"condition": self._condition(x)})[0]
+
+
+def _check_counts(batch: Any, n: Any) -> None:
+    for value, what in ((batch, "batch"), (n, "n")):
+        if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
+            raise InputError(f"{what} must be a positive integer, got {value!r}")
+
+
+def _sample_sged_mixture(
+    params: dict[str, np.ndarray],
+    n: int,
+    lower: np.ndarray,
+    upper: np.ndarray,
+    rng: np.random.Generator,
+) -> np.ndarray:
+    r"""``n`` exact samples :math:`(B, n, K)` of each row of an MV-SGED mixture's ``params``
+    with its uniform background over ``[lower, upper]``."""
+    from zoo.sim import MMSGED
+
+    weight = params["weight"].astype(np.float64)
+    B, N = weight.shape
+    K = params["loc"].shape[-1]
+    # The components' own weights; the background is drawn on its own below.
+    weight = weight / np.maximum(weight.sum(-1, keepdims=True), np.finfo(np.float64).tiny)
+    mixture = MMSGED(
+        np.broadcast_to(weight[:, None], (B, n, N)),
+        *(params[name][:, None] for name in ("loc", "scale", "skew", "kurtosis", "rotation")),
+    )
+    sample = mixture.sample(rng)
+    background = params["background"].astype(np.float64)
+    if background.any():
+        uniform = lower + (upper - lower) * rng.random((B, n, K))
+        outlier = rng.random((B, n)) < background[:, None]
+        sample = np.where(outlier[..., None], uniform, sample)
+    return sample.astype(np.float32)

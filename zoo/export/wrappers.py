@@ -33,8 +33,12 @@ from zoo.models import DensityModel
 
 Shape = tuple[int | str, ...]
 
-PARAMS = ("weight", "mean", "covariance", "lower", "diagonal", "background")
-r"""The outputs of ``params``, in order: a mixture of LDL Gaussians and a background weight."""
+PARAMS = {
+    "ldl": ("weight", "mean", "covariance", "lower", "diagonal", "background"),
+    "sged": ("weight", "loc", "scale", "skew", "kurtosis", "rotation", "background"),
+}
+r"""The outputs of ``params``, in order: a mixture of LDL Gaussians or of MV-SGEDs, and a
+background weight."""
 
 
 @dataclass(frozen=True)
@@ -111,11 +115,15 @@ class EncodedSetLogProb(_Wrapper):
 
 
 class Params(_Wrapper):
-    r"""``params(condition)``: the mixture outputs of :data:`PARAMS` in order."""
+    r"""``params(condition)``: the mixture outputs of one entry of :data:`PARAMS` in order."""
+
+    def __init__(self, model: DensityModel, names: tuple[str, ...]) -> None:
+        super().__init__(model)
+        self.names = names
 
     def forward(self, condition: Tensor) -> tuple[Tensor, ...]:
         params = self.model.params(condition)
-        return tuple(params[name] for name in PARAMS)
+        return tuple(params[name] for name in self.names)
 
 
 class BinProbs(_Wrapper):
@@ -149,8 +157,9 @@ class SampleBins(_Wrapper):
         return self.model.sample_from_noise(condition, u, v)
 
 
-def _noise(family: str, K: int) -> tuple[type[_Wrapper], tuple[NoiseSpec, ...]]:
-    r"""The sample wrapper of a family and its noise, as the family's ``noise`` draws it."""
+def _noise(family: str, K: int) -> tuple[type[_Wrapper] | None, tuple[NoiseSpec, ...]]:
+    r"""The sample wrapper of a family and its noise, as the family's ``noise`` draws it; no
+    wrapper for the MV-SGED mixture, whose Gamma variates' shapes depend on the condition."""
     per_row, per_dimension = ("batch", "samples"), ("batch", "samples", K)
     if family in ("gaussian", "flow"):
         return SampleNormal, (NoiseSpec("z", "normal", per_dimension),)
@@ -165,15 +174,17 @@ def _noise(family: str, K: int) -> tuple[type[_Wrapper], tuple[NoiseSpec, ...]]:
             NoiseSpec("u", "uniform", per_row),
             NoiseSpec("v", "uniform", per_dimension),
         )
+    if family == "sged-mixture":
+        return None, ()
     raise ValueError(f"no graphs for family {family!r}")
 
 
 def graph_specs(model: DensityModel) -> list[GraphSpec]:
     r"""The graphs of a model's family, in export order.
 
-    Every family has ``log_prob``, ``grid_log_prob``, ``set_log_prob``, ``encode``,
-    ``encoded_set_log_prob`` and ``sample``; the Gaussian families add
-    ``params`` and the discretized family ``bin_probs``.
+    Every family has ``log_prob``, ``grid_log_prob``, ``set_log_prob``, ``encode`` and
+    ``encoded_set_log_prob``, and every family but the MV-SGED mixture ``sample``; the mixture
+    families add ``params`` and the discretized family ``bin_probs``.
 
     Raises:
         ValueError: A family without graphs.
@@ -215,26 +226,35 @@ def graph_specs(model: DensityModel) -> list[GraphSpec]:
             ),
             (TensorSpec("log_prob", ("batch", "grid")),),
         ),
-        GraphSpec(
-            "sample",
-            sampler(model),
-            (condition, *(TensorSpec(n.name, n.shape) for n in noise)),
-            (TensorSpec("sample", ("batch", "samples", K)),),
-            noise,
-        ),
     ]
+    if sampler is not None:
+        specs.append(
+            GraphSpec(
+                "sample",
+                sampler(model),
+                (condition, *(TensorSpec(n.name, n.shape) for n in noise)),
+                (TensorSpec("sample", ("batch", "samples", K)),),
+                noise,
+            )
+        )
     if hasattr(model, "params"):
         N = getattr(model, "components", 1)
         shapes = {
             "weight": ("batch", N),
             "mean": ("batch", N, K),
+            "loc": ("batch", N, K),
             "covariance": ("batch", N, K, K),
             "lower": ("batch", N, K, K),
             "diagonal": ("batch", N, K),
+            "scale": ("batch", N, K),
+            "skew": ("batch", N, K),
+            "kurtosis": ("batch", N),
+            "rotation": ("batch", N, K, K),
             "background": ("batch",),
         }
-        outputs = tuple(TensorSpec(name, shapes[name]) for name in PARAMS)
-        specs.append(GraphSpec("params", Params(model), (condition,), outputs))
+        names = PARAMS["sged" if model.family == "sged-mixture" else "ldl"]
+        outputs = tuple(TensorSpec(name, shapes[name]) for name in names)
+        specs.append(GraphSpec("params", Params(model, names), (condition,), outputs))
     if hasattr(model, "bin_probs"):
         bins = ("batch", *(model.bins,) * K)
         specs.append(

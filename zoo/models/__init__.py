@@ -7,6 +7,7 @@ r"""The model families and the condition encoders they share.
 | ``gmm`` | :class:`~zoo.models.gmm.GaussianMixture` | Parametric GMM |
 | ``discretized`` | :class:`~zoo.models.discretized.Discretized` | Discretized |
 | ``flow`` | :class:`~zoo.models.flow.Flow` | Generative NF |
+| ``sged-mixture`` | :class:`~zoo.models.sged_mixture.SGEDMixture` | (the simulator's MV-SGED) |
 """
 
 __all__ = ["FAMILIES", "DataSpec", "DensityModel", "family_class"]
@@ -21,6 +22,7 @@ FAMILIES = {
     "gmm": "zoo.models.gmm:GaussianMixture",
     "discretized": "zoo.models.discretized:Discretized",
     "flow": "zoo.models.flow:Flow",
+    "sged-mixture": "zoo.models.sged_mixture:SGEDMixture",
 }
 
 

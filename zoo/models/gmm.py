@@ -2,7 +2,6 @@ r"""Conditional Gaussian mixture with LDL covariances and an optional uniform ba
 
 __all__ = ["MONOMIAL_MAX_K", "GaussianMixture", "LDLMixture"]
 
-import math
 from typing import Any
 
 import torch
@@ -10,7 +9,8 @@ from scipy.special import ndtri
 from scipy.stats import qmc
 from torch import Tensor, nn
 
-from zoo.models.base import LOG_TWO_PI, DataSpec, DensityModel
+from zoo.models.background import BackgroundMixture
+from zoo.models.base import LOG_TWO_PI, DataSpec
 from zoo.models.ldl import (
     ldl_covariance,
     ldl_log_prob,
@@ -26,38 +26,13 @@ MONOMIAL_MAX_K = 2
 r"""The largest :math:`K` at which residual sets are scored as a product of monomials."""
 
 
-class LDLMixture(DensityModel):
-    r"""A mixture of :math:`N` LDL Gaussians, optionally with a uniform background over the
-    residual bounds :math:`[b^-, b^+]`:
-
-    .. math:: p(\epsilon \mid x) = \sum_{n=1}^N w_n(x) \, \mathcal{N}(\epsilon; \mu_n(x),
-        \Sigma_n(x)) + w_{N+1}(x) \frac{[b^- \le \epsilon \le b^+]}{\prod_k (b^+_k - b^-_k)}
-
-    which integrates to one over :math:`\mathbb{R}^K`. Subclasses provide :meth:`mixture`, the
+class LDLMixture(BackgroundMixture):
+    r"""A mixture of :math:`N` LDL Gaussians :math:`f_n = \mathcal{N}(\epsilon; \mu_n(x),
+    \Sigma_n(x))`, optionally with the uniform background of
+    :class:`~zoo.models.background.BackgroundMixture`. Subclasses provide :meth:`mixture`, the
     parameters in standard residual units; this class turns them into densities, samples and
     raw-unit parameters.
-
-    Arguments:
-        spec: The dataset's shape.
-        width: Width of the condition encoder.
-        depth: Depth of the condition encoder.
-        encoder: Whether the family encodes the condition at all.
-        background: Whether to add the uniform background.
     """
-
-    def __init__(
-        self,
-        spec: DataSpec,
-        width: int = 128,
-        depth: int = 3,
-        encoder: bool = True,
-        background: bool = False,
-    ) -> None:
-        super().__init__(spec, width, depth, encoder)
-        self.background = background
-        if background:
-            self.register_buffer("lower_bound", torch.tensor(spec.lower, dtype=torch.float32))
-            self.register_buffer("upper_bound", torch.tensor(spec.upper, dtype=torch.float32))
 
     def mixture(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         r"""The log-weights :math:`(B, M)` of the :math:`N` Gaussians then the background, if
@@ -106,18 +81,6 @@ class LDLMixture(DensityModel):
         terms = log_weight[..., :N] + ldl_log_prob(z, mean, lower_raw, log_d) + self.log_jacobian()
         return self._mix(terms, log_weight, eps)
 
-    def _mix(self, terms: Tensor, log_weight: Tensor, eps: Tensor) -> Tensor:
-        r"""The log of the mixture from the Gaussians' weighted log densities ``terms``
-        :math:`(..., N)` at residuals ``eps`` :math:`(..., K)`, with the background's."""
-        N = terms.shape[-1]
-        if self.background:
-            inside = ((eps >= self.lower_bound) & (eps <= self.upper_bound)).all(-1)
-            # The volume of the very box that decides inside, in the module's precision.
-            log_volume = torch.log(self.upper_bound - self.lower_bound).sum()
-            uniform = torch.where(inside, -log_volume, -math.inf)
-            terms = torch.cat([terms, log_weight[..., N:] + uniform.unsqueeze(-1)], -1)
-        return torch.logsumexp(terms, -1)
-
     def noise(
         self, batch: int, n: int, generator: torch.Generator | None = None
     ) -> tuple[Tensor, Tensor, Tensor]:
@@ -143,8 +106,7 @@ class LDLMixture(DensityModel):
         )
         sample = self.unstandardise(ldl_sample(mean, lower_raw, log_d, z))
         if self.background:
-            uniform = self.lower_bound + (self.upper_bound - self.lower_bound) * v
-            sample = torch.where(index.unsqueeze(-1) == N, uniform, sample)
+            sample = torch.where(index.unsqueeze(-1) == N, self._uniform(v), sample)
         return sample
 
     def params(self, x: Tensor) -> dict[str, Tensor]:
