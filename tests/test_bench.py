@@ -45,6 +45,14 @@ def test_every_graph_both_engines_and_the_targets(exported):
         assert expected in text
 
 
+def test_a_family_sampled_from_its_params_is_timed_sampling(exported):
+    results = bench(exported["sged-mixture"].folder, seconds=0.01)
+    assert [row["graph"] for row in results["graphs"]] == ["log_prob", "sample", "params"]
+    sample = results["graphs"][1]["batch1"]
+    assert sample["onnxruntime"]["median_us"] > 0 and sample["torch"]["median_us"] > 0
+    assert isinstance(results["targets"][0]["met"], bool)
+
+
 def test_engines_are_timed_in_alternating_rounds():
     order = []
     ours, theirs = _interleaved(

@@ -30,7 +30,7 @@ def _frame(built, case, landmarks=6, hypotheses=9, seed=0):
 
 
 @pytest.mark.parametrize(
-    "case", ["gmm-image", "gaussian", "discretized", "flow", "fixed-gaussian"]
+    "case", ["gmm-image", "gaussian", "discretized", "flow", "fixed-gaussian", "sged-mixture"]
 )
 def test_likelihood_is_the_sum_of_row_wise_log_prob(built, case):
     model, conditions, positions, matches, particles = _frame(built, case)

@@ -97,6 +97,8 @@ def test_existing_run_unknown_family_and_bad_options(quickstart, baseline, tmp_p
         train(quickstart, "mdn", out=baseline.folder / "x", progress=False)
     with pytest.raises(InputError, match="cannot build family 'gaussian'"):
         train(quickstart, "gaussian", hyperparameters={"components": 3}, progress=False)
+    with pytest.raises(InputError, match="cannot build family 'sged-mixture'.*one component"):
+        train(quickstart, "sged-mixture", hyperparameters={"components": 0}, progress=False)
     with pytest.raises(InputError, match="coupling must be one of affine, spline"):
         train(quickstart, "flow", hyperparameters={"coupling": "additive"}, progress=False)
     with pytest.raises(InputError, match="not a trained run folder"):

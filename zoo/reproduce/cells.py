@@ -131,7 +131,9 @@ PAPER: dict[str, dict[str, dict[str, tuple[float | None, float | None]]]] = {
 # seeds); at K = 2 a peak rate of 3e-3 beat 1e-3, as spline couplings beat affine ones; the gmm
 # runs its whole cosine schedule, which gave it a lower gap than stopping early. The others
 # start from the quick runs measured for their columns (param-k2's gmm overfits after about 40
-# epochs, so it runs 30) and fit one core in under half an hour a cell.
+# epochs, so it runs 30) and fit one core in under half an hour a cell. The sged-mixture, not
+# in the paper, takes the gmm's settings with 200 epochs, since its steps cost about a fifth
+# more than the 16-component gmm's, and on TRN the epochs of the gmm-k3, whose outputs it has.
 _SCALAR_K1 = (
     Cell("scalar-k1", "fixed-gaussian", "fixed-gaussian"),
     Cell("scalar-k1", "gaussian", "gaussian", {"max_epochs": 200}, paper_row="gaussian"),
@@ -145,6 +147,14 @@ _SCALAR_K1 = (
     ),
     Cell("scalar-k1", "discretized", "discretized", {"max_epochs": 100}, paper_row="discretized"),
     Cell("scalar-k1", "flow", "flow", {"max_epochs": 150}, paper_row="flow"),
+    Cell(
+        "scalar-k1",
+        "sged-mixture",
+        "sged-mixture",
+        {"max_epochs": 200, "patience": 200},
+        {"components": 3, "width": 64},
+        note="not in the paper: 3 MV-SGEDs, as many as the truth's modes",
+    ),
 )
 _SCALAR_K2 = (
     Cell("scalar-k2", "fixed-gaussian", "fixed-gaussian"),
@@ -171,6 +181,14 @@ _SCALAR_K2 = (
         {"max_epochs": 100, "learning_rate": 3e-3},
         {"coupling": "spline"},
         paper_row="flow",
+    ),
+    Cell(
+        "scalar-k2",
+        "sged-mixture",
+        "sged-mixture",
+        {"max_epochs": 200, "patience": 200, "learning_rate": 3e-3},
+        {"components": 3},
+        note="not in the paper: 3 MV-SGEDs, as many as the truth's modes",
     ),
 )
 _SCALAR_K6 = (
@@ -324,6 +342,14 @@ _TRN = (
         {"max_epochs": 12},
         {"width": 128, "depth": 3},
         paper_row="flow",
+    ),
+    Cell(
+        "trn-synthetic",
+        "sged-mixture",
+        "sged-mixture",
+        {"max_epochs": 40},
+        {"width": 128, "depth": 3, "components": 3, "background": True},
+        note="not in the paper: 3 MV-SGEDs and a background, the gmm-k3's outputs",
     ),
 )
 
