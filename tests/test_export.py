@@ -16,7 +16,7 @@ from zoo.cli import run
 from zoo.errors import InputError
 from zoo.export import ParityError, export_run
 from zoo.export import exporter as exporting
-from zoo.export.parity import TOLERANCE
+from zoo.export.parity import TOLERANCE, resolve_ties
 from zoo.export.rewrite import expand_two_sided_broadcasts
 from zoo.export.test_data import read_test_data
 from zoo.runtime import check_manifest
@@ -120,6 +120,47 @@ def test_a_graph_that_differs_fails_the_export(exported, tmp_path, monkeypatch):
         export_run(run_folder, out)
     assert not list(tmp_path.iterdir())  # neither the export nor its partial folder
     assert run(["export", run_folder, "--onnx", "--out", str(out)]) == 1
+
+
+class _ShiftedChoice(torch.nn.Module):
+    def __init__(self, module):
+        super().__init__()
+        self.module = module
+
+    def forward(self, condition, u, v):
+        return self.module(condition, (u + 0.01) % 1.0, v)
+
+
+def test_a_sampler_that_picks_other_bins_fails_the_export(exported, tmp_path, monkeypatch):
+    # A choice uniform 0.01 off moves many draws to other bins: no tie excuses that.
+    original = exporting.export_graph
+
+    def export_wrong(spec, example, path, metadata):
+        if spec.name == "sample":
+            spec = dataclasses.replace(spec, module=_ShiftedChoice(spec.module))
+        return original(spec, example, path, metadata)
+
+    monkeypatch.setattr(exporting, "export_graph", export_wrong)
+    run_folder = exported["discretized"].manifest["run"]["folder"]
+    with pytest.raises(ParityError, match="sample.onnx does not reproduce"):
+        export_run(run_folder, tmp_path / "export")
+
+
+def test_ties_are_resolved_draw_by_draw_and_nothing_else():
+    rng = np.random.default_rng(0)
+    reference = rng.normal(size=(2, 5, 2))
+    below, above = reference.copy(), reference.copy()
+    below[0, 3] += 0.125  # draw (0, 3) lies on a tie: the nudged uniform picks the next bin
+    sample = reference.copy()
+    sample[0, 3] = below[0, 3]
+    resolved, ties = resolve_ties(sample, [reference, below, above])
+    np.testing.assert_array_equal(resolved, sample)
+    assert ties == 1
+    # A draw off where no nudge moves it is judged against the unnudged reference.
+    sample[1, 2] += 0.125
+    resolved, ties = resolve_ties(sample, [reference, below, above])
+    np.testing.assert_array_equal(resolved[1, 2], reference[1, 2])
+    assert ties == 1
 
 
 def test_reexport_replaces_and_bad_input_is_refused(exported, tmp_path, capsys):

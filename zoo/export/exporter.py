@@ -32,10 +32,12 @@ from zoo.export.manifest import (
 from zoo.export.onnx import OPSET, export_graph
 from zoo.export.parity import (
     PROBES,
+    TIE_MARGIN,
     Comparison,
     ParityError,
     compare,
     probe_inputs,
+    resolve_ties,
     summarise,
 )
 from zoo.export.test_data import TEST_DATA, write_test_data
@@ -114,12 +116,31 @@ def _probe(
     session: ort.InferenceSession,
     inputs: tuple[torch.Tensor, ...],
 ) -> tuple[Comparison, list[np.ndarray]]:
-    r"""Parity of one probe, and the float32 torch outputs."""
+    r"""Parity of one probe, and the float32 torch outputs.
+
+    A sampler's draws whose choice uniform ``u`` lies on a tie are judged against the float64
+    draw on the side each runtime took (:func:`~zoo.export.parity.resolve_ties`), and counted
+    in the figures as ``ties``."""
     expected = _torch_outputs(spec.module, inputs)
-    truth = _torch_outputs(reference.module, tuple(x.double() for x in inputs))
+    doubles = tuple(x.double() for x in inputs)
+    truth = _torch_outputs(reference.module, doubles)
     feed = {t.name: x.numpy() for t, x in zip(spec.inputs, inputs, strict=True)}
     names = [tensor.name for tensor in spec.outputs]
-    return compare(expected, session.run(None, feed), truth, names), expected
+    actual = session.run(None, feed)
+    choice = [i for i, t in enumerate(spec.inputs) if t.name == "u"]
+    if not choice:
+        return compare(expected, actual, truth, names), expected
+    (index,) = choice
+    references = [truth[0]]
+    for margin in (-TIE_MARGIN, TIE_MARGIN):
+        nudged = list(doubles)
+        nudged[index] = (doubles[index] + margin).clamp(0.0, 1.0)
+        references.append(_torch_outputs(reference.module, tuple(nudged))[0])
+    ours, ties = resolve_ties(actual[0].astype(np.float64), references)
+    theirs, torch_ties = resolve_ties(expected[0].astype(np.float64), references)
+    comparison = compare(expected, actual, [ours], names, torch_reference=[theirs])
+    comparison.figures["ties"] = ties + torch_ties
+    return comparison, expected
 
 
 def _export_graph(

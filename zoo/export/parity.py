@@ -18,11 +18,13 @@ __all__ = [
     "PROBES",
     "RELATIVE",
     "SLACK",
+    "TIE_MARGIN",
     "TOLERANCE",
     "Comparison",
     "ParityError",
     "compare",
     "probe_inputs",
+    "resolve_ties",
     "summarise",
 ]
 
@@ -55,6 +57,10 @@ PROBES = {
 }
 r"""Named probes: the batch (rows, or total evaluations of a grid or sampler) and whether the
 residuals leave the bounds."""
+TIE_MARGIN = 1e-5
+r"""How far a sampler's choice uniform is nudged to find the draws that lie on a tie between two
+components or bins (:func:`resolve_ties`): well beyond the float32 rounding of cumulative
+probabilities, far below a probability a broken graph could miss by."""
 
 
 class ParityError(RuntimeError):
@@ -161,6 +167,7 @@ def compare(
     actual: Sequence[np.ndarray],
     reference: Sequence[np.ndarray],
     names: Sequence[str],
+    torch_reference: Sequence[np.ndarray] | None = None,
 ) -> Comparison:
     r"""Compares onnxruntime's outputs with float32 torch's, and both with float64 torch's.
 
@@ -169,6 +176,8 @@ def compare(
         actual: The onnxruntime outputs.
         reference: The float64 torch outputs on the same inputs.
         names: The outputs' names, for messages.
+        torch_reference: The float64 outputs to judge float32 torch by, where they differ
+            from onnxruntime's (:func:`resolve_ties`); ``reference`` by default.
 
     Returns:
         The figures ``max_abs_diff`` between onnxruntime and float32 torch on finite values
@@ -181,8 +190,13 @@ def compare(
     figures: dict[str, Any] = dict.fromkeys(keys, 0.0)
     figures["nonfinite"] = 0
     comparison = Comparison(figures)
-    for name, want, got, true in zip(names, expected, actual, reference, strict=True):
-        want, got, true = (np.asarray(a, dtype=np.float64) for a in (want, got, true))
+    torch_reference = reference if torch_reference is None else torch_reference
+    for name, want, got, true, torch_true in zip(
+        names, expected, actual, reference, torch_reference, strict=True
+    ):
+        want, got, true, torch_true = (
+            np.asarray(a, dtype=np.float64) for a in (want, got, true, torch_true)
+        )
         if want.shape != got.shape:
             comparison.problems.append(f"{name}: shape {got.shape}, want {want.shape}")
             continue
@@ -195,12 +209,28 @@ def compare(
             continue
         diff = np.abs(got[finite] - want[finite])
         small = np.abs(want[finite]) < 10
-        both = finite & np.isfinite(true)
-        ours, theirs = np.abs(got[both] - true[both]), np.abs(want[both] - true[both])
+        both = finite & np.isfinite(true) & np.isfinite(torch_true)
+        ours, theirs = np.abs(got[both] - true[both]), np.abs(want[both] - torch_true[both])
         for key, values in zip(keys, (diff, diff[small], ours, theirs), strict=True):
             figures[key] = max(figures[key], float(values.max(initial=0.0)))
         comparison.errors.append((name, true[both], ours, theirs))
     return comparison
+
+
+def resolve_ties(sample: np.ndarray, references: Sequence[np.ndarray]) -> tuple[np.ndarray, int]:
+    r"""Per draw, the float64 sample of ``references`` :math:`(B, n, K)` nearest to
+    ``sample``, and how many draws took another than the first.
+
+    The references are the float64 sampler on the probe's noise and on its choice uniform
+    nudged by :data:`TIE_MARGIN` either way. A choice uniform within float32 rounding of a
+    cumulative probability picks either neighbouring component or bin, depending on how a
+    runtime rounds the probabilities; away from such a tie the nudged references are the
+    first one, so nothing else is excused.
+    """
+    distance = np.stack([np.abs(sample - r).max(-1) for r in references])
+    nearest = distance.argmin(0)
+    resolved = np.take_along_axis(np.stack(references), nearest[None, ..., None], 0)[0]
+    return resolved, int((nearest != 0).sum())
 
 
 def summarise(comparisons: Mapping[str, Comparison]) -> dict[str, Any]:
