@@ -183,7 +183,8 @@ def main() -> None:
         "--models",
         type=Path,
         nargs="+",
-        default=[Path("export") / f"{family}.trn-synthetic" for family in FAMILIES],
+        default=None,
+        help="export folders [every export/<family>.trn-synthetic there is]",
     )
     parser.add_argument("--particles", type=int, default=1000)
     parser.add_argument("--json", type=Path, default=Path("benchmarks/results/flight.json"))
@@ -193,8 +194,13 @@ def main() -> None:
     recipe = load_flight_recipe(args.recipe)
     if args.frames is not None:
         recipe = dataclasses.replace(recipe, frames=args.frames)
+    folders = args.models or [
+        folder
+        for folder in (Path("export") / f"{family}.trn-synthetic" for family in FAMILIES)
+        if folder.is_dir()
+    ]
     models = {}
-    for folder in args.models:
+    for folder in folders:
         model = DensityModel.load(folder)
         models[model.model_id] = model
     settings = FilterSettings(particles=args.particles)
