@@ -169,6 +169,25 @@ def test_gradients_reach_every_parameter(condition_shape):
         assert parameter.grad.abs().sum() > 0, name
 
 
+def test_a_far_narrow_box_like_component_keeps_gradients_finite():
+    # One component as narrow and as box-like as the bounds allow: ||u||^p of a residual far
+    # from it overflows float32, which must not reach the gradients through its zero weight.
+    model = make_model(2, dtype=torch.float32).train()
+    K, per = 2, sum(model.sizes)
+    with torch.no_grad():
+        model.head.weight.zero_()
+        component = model.head.bias[:per]
+        component[K : 2 * K] = -40.0  # log-scales at their floor
+        component[-1] = 40.0  # the shape at its ceiling
+    x = torch.randn(8, 3)
+    eps = torch.full((8, 2), 3.9)
+    loss = -model.log_prob(x, eps).mean()
+    loss.backward()
+    assert torch.isfinite(loss)
+    for name, parameter in model.named_parameters():
+        assert torch.isfinite(parameter.grad).all(), name
+
+
 def test_grid_and_set_log_prob_agree_with_log_prob():
     model = make_model(2)
     x = conditions(4)

@@ -26,6 +26,11 @@ r"""The bound on each skew :math:`|\lambda_k|`: at :math:`\pm 1` one half-axis h
 scale and the density is singular."""
 _SQUARED_NORM_FLOOR = 1e-30
 r"""Keeps :math:`\|u\|^p` differentiable at the location, where :math:`\|u\| = 0`."""
+_LOG_POWER_CEILING = 80.0
+r"""Caps :math:`\log \|u\|^p`: far from a narrow component of large :math:`p`, :math:`\|u\|^p`
+overflows float32 (:math:`10^{40}` at :math:`\|u\| = 10^4`, :math:`p = 10`), and the infinite
+term, of weight zero in the mixture, makes its gradient NaN. At the cap the component's density
+is :math:`e^{-e^{80}}`, zero in any precision."""
 
 
 def givens_rotation(angles: Tensor, K: int) -> Tensor:
@@ -192,7 +197,8 @@ class SGEDMixture(BackgroundMixture):
         y = (offset.unsqueeze(-1) * rotation).sum(-2)
         u = y * torch.exp(-log_scale) / (1 + skew * torch.sign(y))
         squared_norm = (u * u).sum(-1).clamp_min(_SQUARED_NORM_FLOOR)
-        power = torch.exp(0.5 * kurtosis * torch.log(squared_norm))
+        log_power = 0.5 * kurtosis * torch.log(squared_norm)
+        power = torch.exp(log_power.clamp(max=_LOG_POWER_CEILING))
         terms = (
             log_weight[..., :N]
             + self._log_normaliser(log_scale, kurtosis)
