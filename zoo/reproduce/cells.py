@@ -135,7 +135,9 @@ PAPER: dict[str, dict[str, dict[str, tuple[float | None, float | None]]]] = {
 # in the paper, takes the gmm's settings with 200 epochs, since its steps cost about a fifth
 # more than the 16-component gmm's, and on TRN the epochs of the gmm-k3, whose outputs it has.
 # On the scalar columns 3 components, as many as the truth's modes, left seeds on wrong modes
-# (scalar-k1 test gaps 0.006 to 0.039 over five seeds); 6 took the worst seed to 0.008.
+# (scalar-k1 test gaps 0.006 to 0.039 over five seeds), and so did 6 on the gmm's K = 1
+# settings (a 64-wide encoder at a peak rate of 1e-3: 0.003 to 0.024); 6 on the K = 2 ones
+# (128 wide, 3e-3) took seeds 0 and 1 from validation NLLs 0.6706 / 0.6691 to 0.6543 / 0.6538.
 _SCALAR_K1 = (
     Cell("scalar-k1", "fixed-gaussian", "fixed-gaussian"),
     Cell("scalar-k1", "gaussian", "gaussian", {"max_epochs": 200}, paper_row="gaussian"),
@@ -153,8 +155,8 @@ _SCALAR_K1 = (
         "scalar-k1",
         "sged-mixture",
         "sged-mixture",
-        {"max_epochs": 200, "patience": 200},
-        {"components": 6, "width": 64},
+        {"max_epochs": 200, "patience": 200, "learning_rate": 3e-3},
+        {"components": 6},
         note="not in the paper: 6 MV-SGEDs, twice the truth's modes",
     ),
 )
