@@ -34,7 +34,8 @@ MODEL = "sged-mixture"
 
 
 def paired(model: Path, other: Path) -> dict[str, float]:
-    r"""The other's NLL minus the model's, paired over the rows both score."""
+    r"""How far the model's NLL is below the other's: the other's minus the model's, paired
+    over the rows both score (``test_log_prob.npy`` holds log densities)."""
     difference = np.load(model) - np.load(other)
     difference = difference[np.isfinite(difference)]
     se = float(difference.std(ddof=1) / math.sqrt(len(difference)))
@@ -84,7 +85,7 @@ def main() -> None:
                 "log_prob_batch1_us": log_prob["batch1"]["onnxruntime"]["median_us"],
                 "paired": None
                 if name == MODEL
-                else paired(folder / LOG_PROB, folders[MODEL] / LOG_PROB),
+                else paired(folders[MODEL] / LOG_PROB, folder / LOG_PROB),
             }
         )
         Console().print(f"{name}: {results[-1]}")
@@ -95,7 +96,7 @@ def main() -> None:
         + "\n"
     )
     table = Table(title=f"{MODEL} against the others on {COLUMN}, one thread")
-    for column in ("row", "NLL above sged-mixture ± SE", "SE", "s / epoch", "log_prob b=1 µs"):
+    for column in ("row", "sged-mixture's NLL below ± SE", "SE", "s / epoch", "log_prob b=1 µs"):
         table.add_column(column, justify="left" if column == "row" else "right")
     for row in results:
         pair = row["paired"]
