@@ -30,7 +30,8 @@ def log_gamma(x: Tensor) -> Tensor:
     \sum_{i < n} \log (x + i)` with :math:`n =` :data:`LOG_GAMMA_SHIFT`, then sums
     :math:`(z - \tfrac12) \log z - z + \tfrac12 \log 2\pi + \sum_k c_k z^{1 - 2k}` at
     :math:`z = x + n`. In float64 it agrees with :func:`scipy.special.gammaln` to
-    :math:`10^{-11}` absolute for every :math:`x > 0`. In float32 its terms, about ten times the
+    :math:`3 \cdot 10^{-11}` absolute from :math:`x = 10^{-4}` to :math:`10^4`, and to
+    :math:`10^{-6}` relative beyond. In float32 its terms, about ten times the
     result, cancel to an error of a few :math:`10^{-6}`: a model evaluates it in float64 and
     rounds the result, which costs nothing, since it is taken once per component and
     condition.
