@@ -18,9 +18,10 @@ from zoo.models.ldl import log_diagonal
 from zoo.models.special import log_gamma
 
 KURTOSIS_BOUNDS = (0.5, 10.0)
-r"""The range of each component's shape :math:`p`. It holds the simulator's :math:`[1, 8]`
-with room on both sides; below :math:`p = 0.5` the cusp at the mode makes the gradients of
-the location spike, and above 10 the box-like component gains nothing."""
+r"""The range of each component's shape :math:`p`, a choice rather than a limit of the
+density: it holds the simulator's :math:`[1, 8]` with room on both sides, tails heavier than
+Laplace's below 1 included, and keeps a component from degenerating into a box
+(:math:`p \to \infty`) or into tails too heavy to train on (:math:`p \to 0`)."""
 SKEW_BOUND = 0.95
 r"""The bound on each skew :math:`|\lambda_k|`: at :math:`\pm 1` one half-axis has zero
 scale and the density is singular."""
