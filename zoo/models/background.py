@@ -1,11 +1,13 @@
 r"""Mixtures with an optional uniform background over the residual bounds."""
 
-__all__ = ["BackgroundMixture"]
+__all__ = ["BackgroundMixture", "mixture_head"]
 
 import math
 
 import torch
-from torch import Tensor
+from scipy.special import ndtri
+from scipy.stats import qmc
+from torch import Tensor, nn
 
 from zoo.models.base import DataSpec, DensityModel
 
@@ -58,3 +60,26 @@ class BackgroundMixture(DensityModel):
     def _uniform(self, v: Tensor) -> Tensor:
         r"""Background draws from uniforms ``v`` on :math:`[0, 1)`, same shape."""
         return self.lower_bound + (self.upper_bound - self.lower_bound) * v
+
+
+def mixture_head(
+    features: int, K: int, components: int, sizes: tuple[int, ...], background: bool
+) -> nn.Linear:
+    r"""The linear head of a mixture density network on ``features`` condition features: for
+    each component the outputs of ``sizes``, the first :math:`K` its location, then a softmax
+    logit per component and one for the background, if any. The locations' biases start at
+    normal quantiles of a Halton sequence, spread over the standardised data, so that the
+    components do not start alike and collapse into one.
+
+    Raises:
+        ValueError: Fewer than one component.
+    """
+    if components < 1:
+        raise ValueError(f"a mixture needs at least one component, got {components}")
+    size = components * sum(sizes)
+    head = nn.Linear(features, size + components + background)
+    offsets = ndtri(qmc.Halton(d=K, scramble=False).random(components + 1)[1:])
+    with torch.no_grad():
+        bias = head.bias[:size].view(components, -1)
+        bias[:, :K] = torch.as_tensor(offsets, dtype=bias.dtype)
+    return head

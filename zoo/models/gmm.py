@@ -5,11 +5,9 @@ __all__ = ["MONOMIAL_MAX_K", "GaussianMixture", "LDLMixture"]
 from typing import Any
 
 import torch
-from scipy.special import ndtri
-from scipy.stats import qmc
-from torch import Tensor, nn
+from torch import Tensor
 
-from zoo.models.background import BackgroundMixture
+from zoo.models.background import BackgroundMixture, mixture_head
 from zoo.models.base import LOG_TWO_PI, DataSpec
 from zoo.models.ldl import (
     ldl_covariance,
@@ -160,17 +158,10 @@ class GaussianMixture(LDLMixture):
         components: int = 5,
         background: bool = False,
     ) -> None:
-        if components < 1:
-            raise ValueError(f"a mixture needs at least one component, got {components}")
         super().__init__(spec, width, depth, background=background)
         self.components = components
         self.sizes = (self.K, self.K * (self.K - 1) // 2, self.K)
-        size = components * sum(self.sizes)
-        self.head = nn.Linear(self.features, size + components + background)
-        offsets = ndtri(qmc.Halton(d=self.K, scramble=False).random(components + 1)[1:])
-        with torch.no_grad():
-            bias = self.head.bias[:size].view(components, -1)
-            bias[:, : self.K] = torch.as_tensor(offsets, dtype=bias.dtype)
+        self.head = mixture_head(self.features, self.K, components, self.sizes, background)
 
     def hyperparameters(self) -> dict[str, Any]:
         return {

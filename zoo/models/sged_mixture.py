@@ -8,11 +8,10 @@ from typing import Any
 
 import numpy as np
 import torch
-from scipy.special import logit, ndtri
-from scipy.stats import qmc
-from torch import Tensor, nn
+from scipy.special import logit
+from torch import Tensor
 
-from zoo.models.background import BackgroundMixture
+from zoo.models.background import BackgroundMixture, mixture_head
 from zoo.models.base import DataSpec
 from zoo.models.ldl import log_diagonal
 from zoo.models.special import log_gamma
@@ -103,20 +102,15 @@ class SGEDMixture(BackgroundMixture):
         components: int = 3,
         background: bool = False,
     ) -> None:
-        if components < 1:
-            raise ValueError(f"a mixture needs at least one component, got {components}")
         super().__init__(spec, width, depth, background=background)
         K = self.K
         self.components = components
         # Location, log-scale, rotation angles, skew, shape.
         self.sizes = (K, K, K * (K - 1) // 2, K, 1)
-        size = components * sum(self.sizes)
-        self.head = nn.Linear(self.features, size + components + background)
-        offsets = ndtri(qmc.Halton(d=K, scramble=False).random(components + 1)[1:])
+        self.head = mixture_head(self.features, K, components, self.sizes, background)
         lower, upper = KURTOSIS_BOUNDS
         with torch.no_grad():
-            bias = self.head.bias[:size].view(components, -1)
-            bias[:, :K] = torch.as_tensor(offsets, dtype=bias.dtype)
+            bias = self.head.bias[: components * sum(self.sizes)].view(components, -1)
             # Every component starts Gaussian.
             bias[:, -1] = float(logit((2.0 - lower) / (upper - lower)))
 
