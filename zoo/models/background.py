@@ -45,6 +45,27 @@ class BackgroundMixture(DensityModel):
             self.register_buffer("lower_bound", torch.tensor(spec.lower, dtype=torch.float32))
             self.register_buffer("upper_bound", torch.tensor(spec.upper, dtype=torch.float32))
 
+    def mixture(self, x: Tensor) -> tuple[Tensor, ...]:
+        r"""The log-weights :math:`(B, M)` of the :math:`N` components then the background, if
+        any, and the components' parameters in standard units (:meth:`encoded_mixture`)."""
+        return self.encoded_mixture(self.encode(x))
+
+    def encoded_mixture(self, h: Tensor) -> tuple[Tensor, ...]:
+        r""":meth:`mixture` from encoded conditions :math:`(B, F)`."""
+        raise NotImplementedError
+
+    def _log_density(self, *parameters: Tensor) -> Tensor:
+        r"""The mixture density at raw residuals, the last argument :math:`(..., K)`, from
+        :meth:`mixture`'s parameters, broadcasting against their leading axes."""
+        raise NotImplementedError
+
+    def log_prob(self, x: Tensor, eps: Tensor) -> Tensor:
+        return self._log_density(*self.mixture(x), eps)
+
+    def grid_log_prob(self, x: Tensor, eps: Tensor) -> Tensor:
+        parameters = (t.unsqueeze(1) for t in self.mixture(x))
+        return self._log_density(*parameters, eps)
+
     def _mix(self, terms: Tensor, log_weight: Tensor, eps: Tensor) -> Tensor:
         r"""The log of the mixture from the components' weighted log densities ``terms``
         :math:`(..., N)` at residuals ``eps`` :math:`(..., K)`, with the background's."""

@@ -27,27 +27,17 @@ r"""The largest :math:`K` at which residual sets are scored as a product of mono
 class LDLMixture(BackgroundMixture):
     r"""A mixture of :math:`N` LDL Gaussians :math:`f_n = \mathcal{N}(\epsilon; \mu_n(x),
     \Sigma_n(x))`, optionally with the uniform background of
-    :class:`~zoo.models.background.BackgroundMixture`. Subclasses provide :meth:`mixture`, the
-    parameters in standard residual units; this class turns them into densities, samples and
-    raw-unit parameters.
+    :class:`~zoo.models.background.BackgroundMixture`. Subclasses provide
+    :meth:`encoded_mixture`, the parameters in standard residual units; this class turns them
+    into densities, samples and raw-unit parameters.
     """
 
-    def mixture(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    def encoded_mixture(self, h: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         r"""The log-weights :math:`(B, M)` of the :math:`N` Gaussians then the background, if
         any, and the Gaussians' means :math:`(B, N, K)`, ``lower_raw`` :math:`(B, N, K(K-1)/2)`
-        and ``log_d`` :math:`(B, N, K)` in standard units."""
-        return self.encoded_mixture(self.encode(x))
-
-    def encoded_mixture(self, h: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        r""":meth:`mixture` from encoded conditions :math:`(B, F)`."""
+        and ``log_d`` :math:`(B, N, K)` in standard units, from encoded conditions
+        :math:`(B, F)`."""
         raise NotImplementedError
-
-    def log_prob(self, x: Tensor, eps: Tensor) -> Tensor:
-        return self._log_density(*self.mixture(x), eps)
-
-    def grid_log_prob(self, x: Tensor, eps: Tensor) -> Tensor:
-        parameters = (t.unsqueeze(1) for t in self.mixture(x))
-        return self._log_density(*parameters, eps)
 
     def encoded_set_log_prob(self, h: Tensor, eps: Tensor) -> Tensor:
         r"""Each Gaussian's log density is linear in the monomials of the standardised

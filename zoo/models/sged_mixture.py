@@ -128,15 +128,11 @@ class SGEDMixture(BackgroundMixture):
         super().set_normalisation(condition, residual)
         self.residual_std.fill_(float(self.residual_std.square().mean().sqrt()))
 
-    def mixture(self, x: Tensor) -> tuple[Tensor, ...]:
+    def encoded_mixture(self, h: Tensor) -> tuple[Tensor, ...]:
         r"""The log-weights :math:`(B, M)` of the :math:`N` components then the background, if
         any, and in standard units the components' locations :math:`(B, N, K)`, log-scales
         :math:`(B, N, K)`, rotations :math:`(B, N, K, K)`, skews :math:`(B, N, K)` and shapes
-        :math:`(B, N)`."""
-        return self.encoded_mixture(self.encode(x))
-
-    def encoded_mixture(self, h: Tensor) -> tuple[Tensor, ...]:
-        r""":meth:`mixture` from encoded conditions :math:`(B, F)`."""
+        :math:`(B, N)`, from encoded conditions :math:`(B, F)`."""
         h = self.head(h)
         size = self.components * sum(self.sizes)
         outputs = h[:, :size].unflatten(-1, (self.components, sum(self.sizes)))
@@ -150,13 +146,6 @@ class SGEDMixture(BackgroundMixture):
             SKEW_BOUND * torch.tanh(skew),
             lower + (upper - lower) * torch.sigmoid(shape.squeeze(-1)),
         )
-
-    def log_prob(self, x: Tensor, eps: Tensor) -> Tensor:
-        return self._log_density(*self.mixture(x), eps)
-
-    def grid_log_prob(self, x: Tensor, eps: Tensor) -> Tensor:
-        parameters = (t.unsqueeze(1) for t in self.mixture(x))
-        return self._log_density(*parameters, eps)
 
     def encoded_set_log_prob(self, h: Tensor, eps: Tensor) -> Tensor:
         parameters = (t.unsqueeze(1) for t in self.encoded_mixture(h))
