@@ -1,5 +1,6 @@
 # Every target sets up .venv on first use: torch==2.13.0 (the CPU build) goes in before the
-# project so that the pin holds, then the project with its train and dev extras.
+# project so that the pin holds, then the project with its train and dev extras and the
+# Stone Soup and GTSAM adapters' extras, whose tests run with the rest.
 VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
@@ -10,7 +11,7 @@ $(STAMP): pyproject.toml
 	python3 -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet torch==2.13.0
-	$(PY) -m pip install --quiet -e ".[train,dev]"
+	$(PY) -m pip install --quiet -e ".[train,dev,stonesoup,gtsam]"
 	touch $(STAMP)
 
 demo: $(STAMP)

@@ -14,9 +14,11 @@ itself, and the fix error of an oracle that averages the true inliers (the floor
 density that weighs inliers alike). Prints the tables and writes benchmarks/results/flight.json,
 and the first seed's tracks, errors and their CDFs in benchmarks/results/flight/. The filter's
 proposal settings (`FilterSettings`) were chosen on the first 40 frames of seed 7373, which the
-default seeds leave out.
+default seeds leave out. With `--estimator gtsam` each model with Gaussian params also fixes
+every frame by Levenberg-Marquardt on GTSAM factors from the same matches (a row of its own).
 
     python benchmarks/flight.py [--seeds 7374 7375 7376] [--frames 200] [--models DIR ...]
+        [--estimator gtsam] [--json FILE]
 """
 
 import os
@@ -36,10 +38,11 @@ import numpy as np  # noqa: E402
 from rich.console import Console  # noqa: E402
 from rich.table import Table  # noqa: E402
 
+from zoo.errors import InputError, MissingExtra  # noqa: E402
 from zoo.estimators import FilterSettings, Flight, load_flight_recipe  # noqa: E402
 from zoo.estimators.fix import FixSearch  # noqa: E402
 from zoo.estimators.flight_plots import plot_flight  # noqa: E402
-from zoo.estimators.fly import fly_model, summarise  # noqa: E402
+from zoo.estimators.fly import fly_model, frame_fixers, summarise  # noqa: E402
 from zoo.estimators.navigation import error_summary  # noqa: E402
 from zoo.machine import describe_machine  # noqa: E402
 from zoo.runtime import DensityModel  # noqa: E402
@@ -53,6 +56,8 @@ TARGETS = {
     "frame_ms": 20.0,
     "flow_frame_ms": 100.0,
     "simulator_frames_per_cpu_s": 20.0,
+    "other_fix_cep50_within": 0.10,
+    "other_fix_ms": 10.0,
 }
 
 
@@ -84,12 +89,32 @@ def pooled(per_seed: list[dict], name: str, best_fix: float, best_filter: float)
         },
         "time_ms": times,
         "non_inlier_fraction": float(np.mean([m["non_inlier_fraction"] for m in models])),
+        "other_fixes": {
+            other: {
+                **error_summary(
+                    np.concatenate([m["other_fixes"][other]["series"] for m in models]), best_fix
+                ),
+                "time_ms": {
+                    "median": float(
+                        np.median([m["other_fixes"][other]["time_ms"]["median"] for m in models])
+                    ),  # fmt: skip
+                    "p90": float(
+                        np.max([m["other_fixes"][other]["time_ms"]["p90"] for m in models])
+                    ),  # fmt: skip
+                },
+                "from_grid_fix_median": float(
+                    np.median([m["other_fixes"][other]["from_grid_fix"]["median"] for m in models])
+                ),  # fmt: skip
+            }
+            for other in models[0]["other_fixes"]
+        },
     }
 
 
-def fly_seeds(recipe, seeds, models, settings, console, figures=None) -> list[dict]:
-    """Every model over the flight of each seed; the per-seed results of `summarise`, and the
-    first seed's figures in `figures` if given."""
+def fly_seeds(recipe, seeds, models, settings, console, figures=None, estimators=()) -> list:
+    """Every model over the flight of each seed, with the other per-frame fixes `estimators`
+    for the models that suit them; the per-seed results of `summarise`, and the first seed's
+    figures in `figures` if given."""
     results = []
     for seed in seeds:
         flight = Flight.from_recipe(dataclasses.replace(recipe, seed=seed))
@@ -97,13 +122,25 @@ def fly_seeds(recipe, seeds, models, settings, console, figures=None) -> list[di
         runs = {}
         for name, model in models.items():
             started = time.perf_counter()
-            runs[name] = fly_model(flight, model, settings, search)
+            others = [e for e in estimators if suits(model, e)]
+            runs[name] = fly_model(flight, model, settings, search, estimators=others)
             console.print(f"seed {seed}: {name} in {time.perf_counter() - started:.1f} s")
         results.append(summarise(flight, runs, settings, search))
         if figures is not None and seed == seeds[0]:
             figures.mkdir(parents=True, exist_ok=True)
             plot_flight(flight, results[-1], figures)
     return results
+
+
+def suits(model, estimator) -> bool:
+    """Whether the other per-frame fix `estimator` can be made for `model`."""
+    try:
+        frame_fixers(model, [estimator])
+    except MissingExtra:
+        raise
+    except InputError:
+        return False
+    return True
 
 
 def inlier_mean_floor(recipe, seeds) -> dict:
@@ -171,6 +208,9 @@ def table(title: str, rows: dict) -> Table:
             f"{times['update']['median']:.1f}",
             f"{times['frame']['median']:.1f}",
         )
+        for other, fixed in row.get("other_fixes", {}).items():
+            out.add_row(f"{name} · {other}", f"{fixed['cep50']:.4f}", f"{fixed['p90']:.4f}",
+                        *[""] * 9, f"{fixed['time_ms']['median']:.1f}")  # fmt: skip
     return out
 
 
@@ -187,6 +227,7 @@ def main() -> None:
         help="export folders [every export/<family>.trn-synthetic there is]",
     )
     parser.add_argument("--particles", type=int, default=1000)
+    parser.add_argument("--estimator", action="append", default=[], help="also fix with: gtsam")
     parser.add_argument("--json", type=Path, default=Path("benchmarks/results/flight.json"))
     args = parser.parse_args()
     console = Console(width=180)
@@ -206,7 +247,7 @@ def main() -> None:
     settings = FilterSettings(particles=args.particles)
 
     figures = args.json.with_suffix("")
-    per_seed = fly_seeds(recipe, args.seeds, models, settings, console, figures)
+    per_seed = fly_seeds(recipe, args.seeds, models, settings, console, figures, args.estimator)
     fixes = {name: np.concatenate([s["models"][name]["series"]["fix_error"] for s in per_seed])
              for name in models}  # fmt: skip
     filters = {
@@ -308,6 +349,24 @@ def main() -> None:
             "met": simulator["frames_per_cpu_s"] >= TARGETS["simulator_frames_per_cpu_s"],
         },
     ]
+
+    for name, row in rows.items():
+        for other, fixed in row["other_fixes"].items():
+            excess = fixed["cep50"] / row["fix"]["cep50"] - 1
+            targets += [
+                {
+                    "target": f"{other} fix CEP50 of {name} above its grid fix's",
+                    "value": excess,
+                    "limit": TARGETS["other_fix_cep50_within"],
+                    "met": excess <= TARGETS["other_fix_cep50_within"],
+                },
+                {
+                    "target": f"{other} fix of {name}, ms per frame",
+                    "value": fixed["time_ms"]["median"],
+                    "limit": TARGETS["other_fix_ms"],
+                    "met": fixed["time_ms"]["median"] <= TARGETS["other_fix_ms"],
+                },
+            ]
 
     console.print(table(f"{recipe.name}: seeds {args.seeds}, {recipe.frames} frames each", rows))
     console.print(table(f"{best}: the filter's variants", ablation))

@@ -2,6 +2,7 @@
 
 import json
 import shutil
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -11,6 +12,7 @@ from export_cases import exports
 from zoo.cli import run
 from zoo.data import build_dataset
 from zoo.data.recipe import parse_recipe
+from zoo.errors import InputError
 from zoo.estimators import FilterSettings, Flight, load_flight_recipe
 from zoo.estimators.fix import FixSearch
 from zoo.estimators.fly import fly_model
@@ -78,6 +80,41 @@ def test_fly_writes_results_and_figures(models, tmp_path, capsys):
     assert fixed["filter"]["lost_episodes"] == 0
 
 
+def test_the_gtsam_estimator_fixes_every_frame_beside_the_grid_fix(
+    models, tmp_path, tmp_path_factory, capsys
+):
+    pytest.importorskip("gtsam", reason="the gtsam extra is not installed")
+    assert _fly(models, tmp_path / "out", "--estimator", "gtsam") == 0
+    assert "fixed-gaussian.fly-surfaces · gtsam" in capsys.readouterr().out
+    results = json.loads((tmp_path / "out" / "flight.json").read_text())
+    for model in results["models"].values():
+        fixed = model["other_fixes"]["gtsam"]
+        assert len(fixed["series"]) == results["frames"] and fixed["time_ms"]["median"] > 0
+    # The robust factor's cost is the fixed Gaussian + background's negative log likelihood:
+    # Levenberg-Marquardt ends where the grid fix does, to the grid's finest step, 1/512 px.
+    fixed = results["models"]["fixed-gaussian.fly-surfaces"]["other_fixes"]["gtsam"]
+    assert fixed["from_grid_fix"]["p90"] < 2 / 512
+    # A family without Gaussian params cannot give GTSAM factors; the flight says so first.
+    _, exported = exports(tmp_path_factory)
+    flight = Flight.from_recipe(load_flight_recipe(TINY))
+    flow = DensityModel.load(exported["flow"].folder)
+    with pytest.raises(InputError, match="the flow family has no params graph of Gaussians"):
+        fly_model(flight, flow, FilterSettings(particles=100), FixSearch(), estimators=["gtsam"])
+
+
+def test_without_the_gtsam_extra_fly_names_what_to_install(models, tmp_path, monkeypatch, capsys):
+    import zoo.estimators
+
+    for name in [name for name in sys.modules if name.split(".")[0] == "gtsam"]:
+        monkeypatch.setitem(sys.modules, name, None)
+    monkeypatch.setitem(sys.modules, "gtsam", None)
+    monkeypatch.delitem(sys.modules, "zoo.estimators.gtsam", raising=False)
+    monkeypatch.delattr(zoo.estimators, "gtsam", raising=False)
+    assert _fly(models, tmp_path / "out", "--estimator", "gtsam") == 2
+    assert "pip install 'aleatoric-zoo[gtsam]'" in _one_line_error(capsys)
+    assert not (tmp_path / "out" / "flight.json").exists()
+
+
 def test_a_seeded_flight_flies_bit_for_bit(models):
     flight = Flight.from_recipe(load_flight_recipe(TINY))
     model = DensityModel.load(models["gmm"])
@@ -122,6 +159,8 @@ def test_bad_input_gets_one_line_exit_2_and_keeps_earlier_results(
 
     assert _fly({**models, "again": models["gmm"]}, out) == 2
     assert "give each once" in _one_line_error(capsys)
+    assert _fly(models, out, "--estimator", "ekf") == 2
+    assert "no estimator ekf; estimators: gtsam" in _one_line_error(capsys)
     assert run(["fly", str(TINY), "--out", str(out)]) == 2  # no --model: the parser's usage
     assert (out / "flight.json").read_text() == "earlier results"
     assert sorted(p.name for p in out.iterdir()) == ["flight.json"]

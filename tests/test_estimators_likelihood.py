@@ -2,9 +2,9 @@
 
 import numpy as np
 import pytest
-from export_cases import CASES, exports
+from export_cases import exports
+from frames import TRUTH, landmark_frame
 
-from zoo.data import Dataset
 from zoo.errors import InputError
 from zoo.estimators import FixSearch, LandmarkLikelihood, frame_fix
 from zoo.runtime import DensityModel
@@ -15,25 +15,11 @@ def built(tmp_path_factory):
     return exports(tmp_path_factory)
 
 
-def _frame(built, case, landmarks=6, hypotheses=9, seed=0):
-    r"""A model and a frame whose residuals at ``truth`` are held-out test residuals."""
-    folders, exported = built
-    model = DensityModel.load(exported[case].folder)
-    test = Dataset.open(folders[CASES[case][0]]).split("test").load()
-    rng = np.random.default_rng(seed)
-    rows = rng.choice(len(test["residual"]), landmarks, replace=False)
-    truth = np.array([300.0, 410.0])
-    positions = rng.uniform(0, 1000, (landmarks, 2))
-    matches = positions - truth - test["residual"][rows]
-    particles = truth + rng.normal(0, 0.5, (hypotheses, 2))
-    return model, test["condition"][rows], positions, matches, particles
-
-
 @pytest.mark.parametrize(
     "case", ["gmm-image", "gaussian", "discretized", "flow", "fixed-gaussian", "sged-mixture"]
 )
 def test_likelihood_is_the_sum_of_row_wise_log_prob(built, case):
-    model, conditions, positions, matches, particles = _frame(built, case)
+    model, conditions, positions, matches, particles = landmark_frame(built, case)
     likelihood = LandmarkLikelihood(model)
     got = likelihood.frame(conditions, positions, matches)(particles)
     want = np.zeros(len(particles))
@@ -43,12 +29,12 @@ def test_likelihood_is_the_sum_of_row_wise_log_prob(built, case):
     assert got.shape == (len(particles),)
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-4)
     # At the truth, the residuals are the stored ones.
-    at_truth = likelihood.residuals(positions, matches, np.array([[300.0, 410.0]]))[:, 0]
-    np.testing.assert_allclose(positions - 0 - matches - [300.0, 410.0], at_truth, atol=1e-4)
+    at_truth = likelihood.residuals(positions, matches, TRUTH[None])[:, 0]
+    np.testing.assert_allclose(positions - 0 - matches - TRUTH, at_truth, atol=1e-4)
 
 
 def test_a_landmark_impossible_everywhere_is_left_out(built):
-    model, conditions, positions, matches, particles = _frame(built, "discretized")
+    model, conditions, positions, matches, particles = landmark_frame(built, "discretized")
     likelihood = LandmarkLikelihood(model)
     kept = likelihood.frame(conditions[1:], positions[1:], matches[1:])(particles)
     # Landmark 0 now matched 50 px away: beyond the bounds [-4, 4] under every hypothesis.

@@ -233,12 +233,19 @@ def fly_command(
     particles: Annotated[int, typer.Option(help="Particles of the filter.")] = 1000,
     stages: Annotated[int, typer.Option(help="Likelihood tempering stages per update.")] = 1,
     seed: Annotated[int, typer.Option(help="Seed of the filter's randomness.")] = 0,
+    estimator: Annotated[
+        list[str] | None,
+        typer.Option(
+            help="Also fix each frame from the same matches with: gtsam (Levenberg–Marquardt "
+            "on GTSAM factors; needs the gtsam extra). Repeat for more."
+        ),
+    ] = None,
 ) -> None:
     r"""Fly every model in the loop of a simulated TRN flight, with dead reckoning beside."""
     from zoo.estimators import FilterSettings, flight_table, fly
 
     settings = FilterSettings(particles=particles, stages=stages, seed=seed)
-    results = fly(flight, model, out=out, settings=settings)
+    results = fly(flight, model, out=out, settings=settings, estimators=estimator or ())
     console.print(flight_table(results))
     console.print(f"wrote {results['out']}/flight.json, tracks.png, errors.png and cdf.png")
 

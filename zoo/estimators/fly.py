@@ -10,14 +10,23 @@ model's), so their differences come from their densities and where those led the
 Reported per model: fix and filter errors as CEP50, 90th / 95th percentile and RMSE, the
 fraction of frames beyond three times the best model's median, lost track, the filter's NEES
 and 95%-ellipse coverage, and the time per frame of the likelihood and of the whole filter
-update on one core.
+update on one core. Other per-frame fixes (:data:`FRAME_FIXES`: ``gtsam``, Levenberg–Marquardt
+on GTSAM factors) can fix each frame from the same matches, beside the grid fix.
 """
 
-__all__ = ["FilterSettings", "FlightRun", "flight_table", "fly", "fly_model", "summarise"]
+__all__ = [
+    "FRAME_FIXES",
+    "FilterSettings",
+    "FlightRun",
+    "flight_table",
+    "fly",
+    "fly_model",
+    "summarise",
+]
 
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -26,7 +35,7 @@ import numpy as np
 import zoo
 from zoo.errors import InputError
 from zoo.estimators.fix import FixSearch, frame_fix
-from zoo.estimators.flight import Flight
+from zoo.estimators.flight import Flight, Observation
 from zoo.estimators.flight_recipe import load_flight_recipe
 from zoo.estimators.likelihood import FrameLikelihood, LandmarkLikelihood
 from zoo.estimators.navigation import consistency, error_summary, lost_episodes, radial_errors
@@ -79,8 +88,9 @@ class FlightRun:
     r"""One estimator's flight: per frame the filter's estimate and covariance, the fix, the
     landmarks matched and how many of them were not inliers, the times in milliseconds of
     encoding the surfaces, of the likelihood calls, of the filter's update (prediction,
-    proposal and update) and of the fix, and whether the filter resampled. A frame without
-    landmarks keeps the prediction as both estimates."""
+    proposal and update) and of the fix, and whether the filter resampled; and by name the
+    positions and milliseconds of the other per-frame fixes flown. A frame without landmarks
+    keeps the prediction as every estimate."""
 
     filter_estimate: np.ndarray
     filter_covariance: np.ndarray
@@ -92,6 +102,45 @@ class FlightRun:
     update_ms: np.ndarray
     fix_ms: np.ndarray
     resampled: np.ndarray
+    other_fixes: dict[str, np.ndarray] = field(default_factory=dict)
+    other_fix_ms: dict[str, np.ndarray] = field(default_factory=dict)
+
+
+FrameFixer = Callable[[Observation], np.ndarray]
+r"""A per-frame fix: the camera position from a frame's matches (at least one)."""
+
+
+def _gtsam_fixer(model: DensityModel) -> FrameFixer:
+    from zoo.estimators import gtsam
+
+    gtsam.check_model(model)
+
+    def fix(observation: Observation) -> np.ndarray:
+        return gtsam.landmark_fix(
+            model, observation.conditions, observation.landmarks, observation.matches
+        ).position
+
+    return fix
+
+
+FRAME_FIXES: dict[str, Callable[[DensityModel], FrameFixer]] = {"gtsam": _gtsam_fixer}
+r"""The other per-frame fixes by name, each made for a model; making one checks that it can
+be: ``gtsam`` needs the extra and a model with a ``params`` graph of Gaussians."""
+
+
+def frame_fixers(model: DensityModel, names: Sequence[str]) -> dict[str, FrameFixer]:
+    r"""The per-frame fixes ``names`` of :data:`FRAME_FIXES` for a model.
+
+    Raises:
+        InputError: A name is not one of them, its extra is not installed, or the model
+            does not suit it.
+    """
+    unknown = sorted(set(names) - set(FRAME_FIXES))
+    if unknown:
+        raise InputError(
+            f"no estimator {', '.join(unknown)}; estimators: {', '.join(FRAME_FIXES)}"
+        )
+    return {name: FRAME_FIXES[name](model) for name in dict.fromkeys(names)}
 
 
 class _Timed:
@@ -121,6 +170,7 @@ def fly_model(
     settings: FilterSettings,
     search: FixSearch,
     advance: Callable[[], None] | None = None,
+    estimators: Sequence[str] = (),
 ) -> FlightRun:
     r"""Flies one model's closed loop over a flight.
 
@@ -130,8 +180,14 @@ def fly_model(
         settings: The particle filter's settings.
         search: The per-frame fix's search.
         advance: Called after each frame (a progress bar).
+        estimators: Other per-frame fixes (:data:`FRAME_FIXES`) to fix each frame with, from
+            the same matches; they do not steer the flight.
+
+    Raises:
+        InputError: An estimator that does not exist or does not suit the model.
     """
     likelihood = LandmarkLikelihood(model)
+    fixers = frame_fixers(model, estimators)
     rng = np.random.default_rng(settings.seed)
     start_covariance = np.eye(2) * flight.start_std**2
     pf = ParticleFilter.from_gaussian(
@@ -157,6 +213,8 @@ def fly_model(
         update_ms=np.zeros(frames),
         fix_ms=np.zeros(frames),
         resampled=np.zeros(frames, dtype=bool),
+        other_fixes={name: np.zeros((frames, 2)) for name in fixers},
+        other_fix_ms={name: np.zeros(frames) for name in fixers},
     )
     for frame in range(frames):
         started = time.perf_counter()
@@ -167,6 +225,8 @@ def fly_model(
         # Simulating the camera's view is the world's time, not the estimator's.
         observation = flight.observe(frame, predicted)
         run.filter_estimate[frame], run.fix[frame] = predicted, predicted
+        for name in fixers:
+            run.other_fixes[name][frame] = predicted
         run.landmarks[frame] = len(observation.landmarks)
         run.non_inliers[frame] = int((observation.match_class != 0).sum())
         if len(observation.landmarks) > 0:
@@ -187,6 +247,10 @@ def fly_model(
             run.update_ms[frame] = (predicting + finished - fixed) * 1e3
             run.likelihood_ms[frame] = timed.seconds * 1e3
             run.filter_estimate[frame], run.fix[frame] = pf.mean, fix.position
+            for name, fixer in fixers.items():
+                started = time.perf_counter()
+                run.other_fixes[name][frame] = fixer(observation)
+                run.other_fix_ms[name][frame] = (time.perf_counter() - started) * 1e3
         run.filter_covariance[frame] = pf.covariance
         if advance is not None:
             advance()
@@ -201,7 +265,8 @@ def summarise(
     flight: Flight, runs: dict[str, FlightRun], settings: FilterSettings, search: FixSearch
 ) -> dict[str, Any]:
     r"""The flight's results: per model the fix's and the filter's errors, lost track,
-    consistency and times, and dead reckoning's errors, with the per-frame series.
+    consistency and times, the other per-frame fixes' errors, times and distances from the
+    grid fix, and dead reckoning's errors, with the per-frame series.
 
     Lost track means a filter error beyond the search radius: the truth then lies outside
     every search window, and no match can be right.
@@ -234,6 +299,15 @@ def summarise(
                 "fix": _times(run.fix_ms),
                 "frame": _times(run.encode_ms + run.fix_ms + run.update_ms),
             },
+            "other_fixes": {
+                other: {
+                    **error_summary(radial_errors(position, truth), best_fix),
+                    "time_ms": _times(run.other_fix_ms[other]),
+                    "from_grid_fix": _times(radial_errors(position, run.fix)),
+                    "series": radial_errors(position, truth).round(4).tolist(),
+                }
+                for other, position in run.other_fixes.items()
+            },
             "landmarks_per_frame": float(run.landmarks.mean()),
             "non_inlier_fraction": float(run.non_inliers.sum() / max(run.landmarks.sum(), 1)),
             "series": {
@@ -263,15 +337,17 @@ def summarise(
 
 
 def _load_models(
-    folders: Sequence[Path], condition_shape: tuple[int, ...]
+    folders: Sequence[Path], condition_shape: tuple[int, ...], estimators: Sequence[str]
 ) -> dict[str, DensityModel]:
-    r"""The models by name (their model ids), each checked against the flight's surfaces."""
+    r"""The models by name (their model ids), each checked against the flight's surfaces and
+    the other per-frame fixes."""
     if not folders:
         raise InputError("give at least one --model export folder")
     models: dict[str, DensityModel] = {}
     for folder in folders:
         model = DensityModel.load(folder)
         LandmarkLikelihood(model).check(condition_shape)
+        frame_fixers(model, estimators)
         if model.model_id in models:
             raise InputError(f"two --model folders hold {model.model_id}; give each once")
         models[model.model_id] = model
@@ -285,6 +361,7 @@ def fly(
     settings: FilterSettings | None = None,
     search: FixSearch | None = None,
     progress: bool = True,
+    estimators: Sequence[str] = (),
 ) -> dict[str, Any]:
     r"""Flies every model over a flight and writes ``flight.json`` and its figures.
 
@@ -297,21 +374,23 @@ def fly(
         settings: The particle filter's settings.
         search: The per-frame fix's search; its radius defaults to the matcher's search range.
         progress: Whether to show a progress bar.
+        estimators: Other per-frame fixes (:data:`FRAME_FIXES`) to fix each frame with.
 
     Returns:
         The results, as written to ``flight.json``.
 
     Raises:
         InputError: A bad recipe, a map image that cannot be used, an export folder that
-            cannot be loaded or fails its checksum, or a model whose ``K`` or condition shape
-            does not match the flight's surfaces.
+            cannot be loaded or fails its checksum, a model whose ``K`` or condition shape
+            does not match the flight's surfaces, or an estimator that does not exist, is not
+            installed or does not suit a model.
     """
     from zoo.estimators.flight_plots import plot_flight
 
     settings = FilterSettings() if settings is None else settings
     flight_recipe = load_flight_recipe(Path(recipe))
     matcher = flight_recipe.camera.matcher
-    loaded = _load_models(models, (matcher.condition_size,) * 2)
+    loaded = _load_models(models, (matcher.condition_size,) * 2, estimators)
     search = FixSearch.for_matcher(matcher) if search is None else search
     out = Path("runs") / f"fly.{flight_recipe.name}" if out is None else Path(out)
     try:
@@ -328,7 +407,7 @@ def fly(
         for name, model in loaded.items():
             task = bar.add_task(f"{flight_recipe.name}: {name}", total=len(flight.truth))
             runs[name] = fly_model(
-                flight, model, settings, search, lambda task=task: bar.advance(task)
+                flight, model, settings, search, lambda task=task: bar.advance(task), estimators
             )
     results = {**summarise(flight, runs, settings, search), "out": str(out)}
     plot_flight(flight, results, out)
@@ -337,8 +416,9 @@ def fly(
 
 
 def flight_table(results: dict[str, Any]) -> Any:
-    r"""A :class:`rich.table.Table` of a flight's results, a row per model and dead reckoning;
-    ``flight.json`` holds the rest (percentiles, RMSE, NEES, each time)."""
+    r"""A :class:`rich.table.Table` of a flight's results, a row per model, per other fix of
+    a model (its fix error and time) and dead reckoning; ``flight.json`` holds the rest
+    (percentiles, RMSE, NEES, each time)."""
     from rich.table import Table
 
     table = Table(title=f"{results['flight']}: {results['frames']} frames, errors in px")
@@ -357,6 +437,9 @@ def flight_table(results: dict[str, Any]) -> Any:
             f"{filtered['coverage_95']:.0%}",
             f"{model['time_ms']['frame']['median']:.1f}",
         )
+        for other, fixed in model["other_fixes"].items():
+            time_ms = f"{fixed['time_ms']['median']:.1f}"
+            table.add_row(f"{name} · {other}", f"{fixed['cep50']:.3f}", *[""] * 4, time_ms)
     dead = results["dead_reckoning"]
     table.add_row("dead reckoning", "", f"{dead['cep50']:.2f}", f"{dead['p90']:.2f}", "", "", "")
     return table

@@ -20,7 +20,7 @@ References:
     | Recursive Bayesian Estimation: Navigation and Tracking Applications (Bergman, 1999)
 """
 
-__all__ = ["FrameLikelihood", "LandmarkLikelihood"]
+__all__ = ["FrameLikelihood", "LandmarkLikelihood", "informative_sum"]
 
 import numpy as np
 
@@ -144,9 +144,14 @@ class FrameLikelihood:
         :math:`(N, 2)`.
 
         A landmark whose density is zero under every hypothesis (a bounded family's residual
-        beyond its bounds everywhere) says nothing about where the camera is, and is left out
-        rather than ruling out every hypothesis.
+        beyond its bounds everywhere) is left out (:func:`informative_sum`).
         """
-        terms = self.per_landmark(hypotheses)
-        informative = np.isfinite(terms).any(axis=1)
-        return terms[informative].sum(axis=0, dtype=np.float64)
+        return informative_sum(self.per_landmark(hypotheses))
+
+
+def informative_sum(terms: np.ndarray) -> np.ndarray:
+    r"""The sum over landmarks of log likelihoods ``terms`` :math:`(L, N)`, float64
+    :math:`(N,)`, leaving out each landmark whose density is zero under all :math:`N`
+    hypotheses: it says nothing about where the camera is, and would rule out every one."""
+    informative = np.isfinite(terms).any(axis=1)
+    return terms[informative].sum(axis=0, dtype=np.float64)
