@@ -285,7 +285,7 @@ def main() -> None:
     ablation = {}
     for label, variant in variants.items():
         if variant == settings:
-            ablation[label] = rows[best]
+            ablation[label] = {**rows[best], "other_fixes": {}}
             continue
         runs = fly_seeds(recipe, args.seeds, {best: models[best]}, variant, console)
         errors = np.concatenate([s["models"][best]["series"]["filter_error"] for s in runs])
@@ -335,14 +335,6 @@ def main() -> None:
             "met": all(rows[n]["time_ms"]["frame"]["median"] <= TARGETS["frame_ms"] for n in fast),
         },
         {
-            "target": "frame time (filter update + fix), flow, ms",
-            "value": {name: rows[name]["time_ms"]["frame"]["median"] for name in flow},
-            "limit": TARGETS["flow_frame_ms"],
-            "met": all(
-                rows[n]["time_ms"]["frame"]["median"] <= TARGETS["flow_frame_ms"] for n in flow
-            ),
-        },
-        {
             "target": "flight simulator frames per CPU second at 30 landmarks",
             "value": simulator["frames_per_cpu_s"],
             "limit": TARGETS["simulator_frames_per_cpu_s"],
@@ -350,6 +342,17 @@ def main() -> None:
         },
     ]
 
+    if flow:  # A target for the flow only where one flew.
+        targets.append(
+            {
+                "target": "frame time (filter update + fix), flow, ms",
+                "value": {name: rows[name]["time_ms"]["frame"]["median"] for name in flow},
+                "limit": TARGETS["flow_frame_ms"],
+                "met": all(
+                    rows[n]["time_ms"]["frame"]["median"] <= TARGETS["flow_frame_ms"] for n in flow
+                ),
+            }
+        )
     for name, row in rows.items():
         for other, fixed in row["other_fixes"].items():
             excess = fixed["cep50"] / row["fix"]["cep50"] - 1

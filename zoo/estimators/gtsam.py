@@ -39,7 +39,7 @@ __all__ = [
     "frame_factors",
     "graph_fix",
     "landmark_fix",
-    "max_mixture_factor",
+    "max_mixture_factors",
     "robust_noise",
 ]
 
@@ -102,54 +102,77 @@ def robust_noise(
     )
 
 
-def max_mixture_factor(
+def max_mixture_factors(
     key: int,
-    own_fix: np.ndarray,
+    own_fixes: np.ndarray,
     weight: np.ndarray,
     mean: np.ndarray,
     lower: np.ndarray,
     diagonal: np.ndarray,
-    background: float,
+    background: np.ndarray,
     volume: float,
-) -> "gtsam.CustomFactor":
-    r"""The max-mixture factor of one landmark on the camera position ``key``.
+) -> list["gtsam.CustomFactor"]:
+    r"""The max-mixture factors of :math:`L` landmarks on the camera position ``key``, each
+    landmark's components prepared together.
 
     Arguments:
         key: The ``Point2`` variable :math:`h`.
-        own_fix: The landmark's own fix :math:`a_l = m_l - z_l` :math:`(K,)`.
-        weight: The components' weights :math:`(N,)`; those of zero weight are dropped.
-        mean: Their means :math:`(N, K)`.
-        lower: Their unit lower-triangular factors :math:`L` :math:`(N, K, K)`.
-        diagonal: Their diagonals :math:`d` :math:`(N, K)`.
-        background: The uniform's weight :math:`b` (0 for none).
+        own_fixes: The landmarks' own fixes :math:`a_l = m_l - z_l` :math:`(L, K)`.
+        weight: The components' weights :math:`(L, N)`; one of zero weight is never chosen.
+        mean: Their means :math:`(L, N, K)`.
+        lower: Their unit lower-triangular factors :math:`L` :math:`(L, N, K, K)`.
+        diagonal: Their diagonals :math:`d` :math:`(L, N, K)`.
+        background: The uniform's weight :math:`b` :math:`(L,)`, 0 for none.
         volume: The volume :math:`V` of the residual bounds.
     """
-    keep = weight > 0
-    weight, mean = np.asarray(weight[keep], np.float64), np.asarray(mean[keep], np.float64)
-    lower, diagonal = np.asarray(lower[keep], np.float64), np.asarray(diagonal[keep], np.float64)
-    whitening = _whitening(lower, diagonal)
-    constant = -np.log(weight) + 0.5 * (K * LOG_2PI + np.log(diagonal).sum(-1))
-    uniform = -math.log(background / volume) if background > 0 else math.inf
-    floor = min(float(constant.min()), uniform)
-    extra = np.sqrt(2.0 * (constant - floor))
-    uniform_extra = math.sqrt(2.0 * (uniform - floor)) if background > 0 else math.inf
+    weight, background = np.asarray(weight, np.float64), np.asarray(background, np.float64)
+    diagonal = np.asarray(diagonal, np.float64)
+    whitening = _whitening(np.asarray(lower, np.float64), diagonal)
+    with np.errstate(divide="ignore"):
+        constant = -np.log(weight) + 0.5 * (K * LOG_2PI + np.log(diagonal).sum(-1))
+        uniform = np.log(volume) - np.log(background)
+    floor = np.minimum(constant.min(-1), uniform)
+    extra = np.sqrt(2.0 * (constant - floor[:, None]))
+    uniform_error = np.zeros((len(weight), K + 1))
+    uniform_error[:, K] = np.sqrt(2.0 * (uniform - floor))
     # The whitened errors are W_n (a - h - mu_n) = offset_n - W_n h.
-    offset = np.einsum("nij,nj->ni", whitening, np.asarray(own_fix, np.float64) - mean)
-    jacobians = np.concatenate([-whitening, np.zeros((len(weight), 1, K))], axis=1)
+    centred = np.asarray(own_fixes, np.float64)[:, None] - np.asarray(mean, np.float64)
+    offset = np.einsum("lnij,lnj->lni", whitening, centred)
+    jacobians = np.concatenate([-whitening, np.zeros((*weight.shape, 1, K))], axis=2)
+    return [
+        _max_mixture(key, *terms)
+        for terms in zip(
+            whitening, offset, constant, extra, jacobians, uniform, uniform_error, strict=True
+        )
+    ]
+
+
+def _max_mixture(
+    key: int,
+    whitening: np.ndarray,
+    offset: np.ndarray,
+    constant: np.ndarray,
+    extra: np.ndarray,
+    jacobians: np.ndarray,
+    uniform: float,
+    uniform_error: np.ndarray,
+) -> "gtsam.CustomFactor":
+    r"""One landmark's max-mixture factor from its prepared components."""
     uniform_jacobian = np.zeros((K + 1, K))
 
     def error(this: "gtsam.CustomFactor", values: "gtsam.Values", H: list | None) -> np.ndarray:
-        position = values.atPoint2(this.keys()[0])
-        whitened = offset - whitening @ position
-        costs = 0.5 * np.einsum("ni,ni->n", whitened, whitened) + constant
-        best = int(np.argmin(costs))
+        whitened = offset - whitening @ values.atPoint2(this.keys()[0])
+        costs = 0.5 * (whitened * whitened).sum(-1) + constant
+        best = int(costs.argmin())
         if costs[best] > uniform:
             if H is not None:
                 H[0] = uniform_jacobian
-            return np.array([0.0] * K + [uniform_extra])
+            return uniform_error
         if H is not None:
             H[0] = jacobians[best]
-        return np.append(whitened[best], extra[best])
+        out = np.empty(K + 1)
+        out[:K], out[K] = whitened[best], extra[best]
+        return out
 
     return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(K + 1), [key], error)
 
@@ -186,30 +209,22 @@ def frame_factors(
     params = model.params(conditions)
     volume = float(np.prod(model.upper.astype(np.float64) - model.lower.astype(np.float64)))
     own_fixes = landmarks - matches
+    if params["weight"].shape[1] > 1:
+        return max_mixture_factors(
+            key, own_fixes, params["weight"], params["mean"], params["lower"],
+            params["diagonal"], params["background"], volume,
+        )  # fmt: skip
     factors = []
-    for index, own_fix in enumerate(own_fixes):
-        weight, background = params["weight"][index], float(params["background"][index])
-        if len(weight) > 1:
-            factors.append(
-                max_mixture_factor(
-                    key,
-                    own_fix,
-                    weight,
-                    params["mean"][index],
-                    params["lower"][index],
-                    params["diagonal"][index],
-                    background,
-                    volume,
-                )
-            )
-            continue
-        covariance = params["covariance"][index, 0].astype(np.float64)
-        prior = own_fix - params["mean"][index, 0]
+    for own_fix, weight, background, mean, covariance in zip(
+        own_fixes, params["weight"][:, 0], params["background"], params["mean"][:, 0],
+        params["covariance"][:, 0], strict=True,
+    ):  # fmt: skip
+        covariance = covariance.astype(np.float64)
         if background > 0:
-            noise = robust_noise(covariance, float(weight[0]), background, volume)
+            noise = robust_noise(covariance, float(weight), float(background), volume)
         else:
             noise = gtsam.noiseModel.Gaussian.Covariance(covariance)
-        factors.append(gtsam.PriorFactorPoint2(key, prior, noise))
+        factors.append(gtsam.PriorFactorPoint2(key, own_fix - mean, noise))
     return factors
 
 
