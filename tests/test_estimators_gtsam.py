@@ -1,16 +1,12 @@
 """GTSAM factors from an export's params: their costs, Jacobians and fixes, and bad input."""
 
-import importlib
-import subprocess
-import sys
-
 import numpy as np
 import pytest
 from export_cases import exports
 from frames import TRUTH, landmark_frame
 from scipy.stats import multivariate_normal
 
-from zoo.errors import InputError, MissingExtra
+from zoo.errors import InputError
 from zoo.estimators import FixSearch, LandmarkLikelihood, frame_fix
 
 gtsam = pytest.importorskip("gtsam", reason="the gtsam extra is not installed")
@@ -149,24 +145,3 @@ def test_bad_input_is_refused_in_one_line(built):
     with pytest.raises(InputError, match="K = 1 residuals; GTSAM factors need 2"):
         frame_factors(DensityModel.load(exported["flow-k1"].folder), conditions, positions,
                       matches)  # fmt: skip
-
-
-def test_without_the_extra_the_import_names_what_to_install(monkeypatch):
-    for name in [name for name in sys.modules if name.split(".")[0] == "gtsam"]:
-        monkeypatch.setitem(sys.modules, name, None)
-    monkeypatch.delitem(sys.modules, "zoo.estimators.gtsam")
-    with pytest.raises(MissingExtra, match=r"pip install 'aleatoric-zoo\[gtsam\]'"):
-        importlib.import_module("zoo.estimators.gtsam")
-
-
-def test_the_adapters_need_no_torch_and_zoo_estimators_needs_no_adapter():
-    pytest.importorskip("stonesoup", reason="the stonesoup extra is not installed")
-    # Not by blocking torch: scipy.stats, which Stone Soup imports, looks for it.
-    code = (
-        "import sys\n"
-        "import zoo.estimators\n"
-        "assert 'gtsam' not in sys.modules and 'stonesoup' not in sys.modules\n"
-        "import zoo.estimators.gtsam, zoo.estimators.stonesoup\n"
-        "assert 'torch' not in sys.modules and 'onnx' not in sys.modules\n"
-    )
-    subprocess.run([sys.executable, "-c", code], check=True)

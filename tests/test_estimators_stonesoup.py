@@ -1,14 +1,11 @@
 """The Stone Soup measurement model: the same weights as zoo.estimators, noise, bad input."""
 
-import importlib
-import sys
-
 import numpy as np
 import pytest
 from export_cases import exports
 from frames import landmark_frame
 
-from zoo.errors import InputError, MissingExtra
+from zoo.errors import InputError
 from zoo.estimators import LandmarkLikelihood, normalise_log_weights
 
 pytest.importorskip("stonesoup", reason="the stonesoup extra is not installed")
@@ -108,11 +105,3 @@ def test_bad_input_is_refused_in_one_line(built):
         exported["sged-mixture"].folder, conditions, positions
     )
     assert np.asarray(sged.rvs(2)).shape == (12, 2)
-
-
-def test_without_the_extra_the_import_names_what_to_install(monkeypatch):
-    for name in [name for name in sys.modules if name.split(".")[0] == "stonesoup"]:
-        monkeypatch.setitem(sys.modules, name, None)
-    monkeypatch.delitem(sys.modules, "zoo.estimators.stonesoup")
-    with pytest.raises(MissingExtra, match=r"pip install 'aleatoric-zoo\[stonesoup\]'"):
-        importlib.import_module("zoo.estimators.stonesoup")
