@@ -40,8 +40,11 @@ def test_every_graph_both_engines_and_the_targets(exported):
     assert [t["limit"] for t in results["targets"]] == [50.0, 3.0, 20.0]
     assert all(isinstance(t["met"], bool) for t in results["targets"])
     assert results["torch"].startswith("torch") and results["torch_skipped"] is None
+    check = results["range_check"]
+    assert 0 < check["batch1_us"] < check["frame_us"]
     text = _text(results)
-    for expected in ("log_prob", "params", "TRN grid_log_prob", "batch-1 log_prob median"):
+    for expected in ("log_prob", "params", "TRN grid_log_prob", "batch-1 log_prob median",
+                     "range check"):  # fmt: skip
         assert expected in text
 
 

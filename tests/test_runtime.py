@@ -5,6 +5,7 @@ import json
 import shutil
 import subprocess
 import sys
+import warnings
 
 import numpy as np
 import pytest
@@ -13,10 +14,17 @@ from export_cases import CASES, exports
 from scipy import stats
 
 from zoo.checkpoint import load_model
+from zoo.condition_range import MARGIN
 from zoo.data import Dataset
 from zoo.errors import ChecksumError, InputError
 from zoo.export.wrappers import PARAMS
-from zoo.runtime import DensityModel, check_manifest, timings
+from zoo.runtime import (
+    DensityModel,
+    OutOfRangeError,
+    OutOfRangeWarning,
+    check_manifest,
+    timings,
+)
 
 
 @pytest.fixture(scope="module")
@@ -346,6 +354,7 @@ def test_manifest_schema(built):
         ),
         (_graph(manifest, "log_prob", file="../../elsewhere.onnx"), "not an .onnx file of"),
         (_graph(manifest, "sample", noise=[{"name": "u"}]), "neither uniform nor normal"),
+        ({**manifest, "condition_range": {"image": False}}, "condition_range is not a range"),
     ]:
         with pytest.raises(InputError, match=message):
             check_manifest(broken)
@@ -355,3 +364,62 @@ def test_timings_helper():
     times = timings(lambda: None, seconds=0.0, warmup=1)
     assert len(times) >= 3 and (times >= 0).all()
     assert len(timings(lambda: None, seconds=10.0, repeats=5)) == 5
+
+
+def _no_warning(call, *args):
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        return call(*args)
+
+
+def test_conditions_outside_the_training_data_are_flagged(built):
+    folders, exported = built
+    folder = exported["gmm"].folder
+    model = DensityModel.load(folder)
+    data = Dataset.open(folders["k2"])
+    assert model.manifest["condition_range"]["rows"] == len(data.split("train"))
+    test = data.split("test").load()
+    x, eps = test["condition"], test["residual"]
+    # Held-out conditions of the training distribution are not flagged; far ones are, once.
+    assert (model.out_of_range(x) <= MARGIN).all()
+    _no_warning(model.log_prob, x, eps)
+    far = np.array([[1e30], [x[0, 0]]], np.float32)
+    with pytest.warns(OutOfRangeWarning, match="1 of 2 conditions lie outside the training"):
+        model.log_prob(far, eps[:2])
+    _no_warning(model.params, far)
+    assert model.out_of_range(far)[0] > 1e20 and model.out_of_range(far)[1] == 0
+
+    strict = DensityModel.load(folder, out_of_range="raise")
+    for call, args in [(strict.log_prob, (far, eps[:2])), (strict.sample, (far, 3)),
+                       (strict.encode, (far,))]:  # fmt: skip
+        with pytest.raises(OutOfRangeError, match="outside the training data") as error:
+            call(*args)
+        _one_line(error.value)
+    _no_warning(strict.log_prob, x, eps)
+    quiet = DensityModel.load(folder, out_of_range="ignore")
+    _no_warning(quiet.log_prob, far, eps[:2])
+    with pytest.raises(InputError, match="out_of_range must be one of warn, raise, ignore"):
+        DensityModel.load(folder, out_of_range="loud")
+
+    # An image model: the same images at 255 times their scale are far outside.
+    image = DensityModel.load(exported["gmm-image"].folder)
+    surfaces = Dataset.open(folders["image"]).split("test").load()["condition"]
+    assert (image.out_of_range(surfaces) <= MARGIN).all()
+    assert (image.out_of_range(surfaces * 255) > 10).all()
+
+
+def test_an_export_without_its_dataset_records_no_range(built, tmp_path, capsys):
+    from zoo.cli import run
+
+    run_folder = tmp_path / "run"
+    shutil.copytree(built[1]["fixed-gaussian"].manifest["run"]["folder"], run_folder)
+    config = json.loads((run_folder / "config.json").read_text())
+    config["dataset"]["folder"] = str(tmp_path / "moved")
+    (run_folder / "config.json").write_text(json.dumps(config))
+    assert run(["export", str(run_folder), "--onnx", "--out", str(tmp_path / "export")]) == 0
+    assert "tiny-k2@1.0.0 is not where the run was trained" in capsys.readouterr().out
+    model = DensityModel.load(tmp_path / "export")
+    assert model.manifest["condition_range"] is None
+    _no_warning(model.log_prob, np.full((1, 1), 1e30, np.float32), np.zeros((1, 2), np.float32))
+    with pytest.raises(InputError, match="records no range of its training conditions"):
+        model.out_of_range(np.zeros((1, 1), np.float32))

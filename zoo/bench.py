@@ -177,7 +177,9 @@ def bench(
     Raises:
         InputError: Not a loadable export folder, or a bad ``threads``.
     """
-    model = DensityModel.load(export, threads=threads)
+    # The graphs are timed on random conditions, which lie outside most training ranges; the
+    # range check that every call with a recorded range adds is timed on its own.
+    model = DensityModel.load(export, threads=threads, out_of_range="ignore")
     network, torch_note = _torch_model(model.manifest) if torch_eager else (None, "not asked for")
     with _torch_threads(threads) if network is not None else contextlib.nullcontext():
         graphs, frames = _measure(model, network, seconds)
@@ -196,6 +198,7 @@ def bench(
         "machine": describe_machine(),
         "graphs": graphs,
         "trn_frame": frames,
+        "range_check": _range_check(model, seconds),
     }
     results["targets"] = _targets(results)
     return results
@@ -250,6 +253,20 @@ def _measure(
             }
         )
     return graphs, frames
+
+
+def _range_check(model: DensityModel, seconds: float) -> dict[str, float] | None:
+    r"""The latency of :meth:`~zoo.runtime.DensityModel.out_of_range` on one condition and on
+    a frame's :data:`FRAME_SURFACES`, which a call under the ``warn`` or ``raise`` policy
+    adds; ``None`` where the export records no range."""
+    if model.condition_range is None:
+        return None
+    rng = np.random.default_rng(3)
+    out = {}
+    for name, batch in (("batch1_us", 1), ("frame_us", FRAME_SURFACES)):
+        x = rng.standard_normal((batch, *model.condition_shape)).astype(np.float32)
+        out[name] = float(np.median(timings(lambda x=x: model.out_of_range(x), seconds)) * 1e6)
+    return out
 
 
 def _targets(results: dict[str, Any]) -> list[dict[str, Any]]:
@@ -341,6 +358,13 @@ def bench_table(results: dict[str, Any]) -> Table:
             "",
         )
     caption = ["b=1: median / p90 latency; b=1024: rows per second"]
+    check = results.get("range_check")
+    if check is not None:
+        caption.append(
+            f"range check, added to each call under the warn and raise policies: "
+            f"{check['batch1_us']:.1f} µs (b=1), {check['frame_us']:.1f} µs "
+            f"({FRAME_SURFACES} conditions)"
+        )
     for target in results["targets"]:
         sign = {"<=": "≤", ">=": "≥"}[target["comparison"]]
         met = {True: "met", False: "NOT met", None: "n/a"}[target["met"]]

@@ -199,6 +199,12 @@ def export_command(
 
     result = export_run(run, out=out)
     console.print(parity_table(result.manifest))
+    if result.manifest["condition_range"] is None:
+        dataset = result.manifest["dataset"].get("identifier", "the run's dataset")
+        console.print(
+            f"{dataset} is not where the run was trained: the export records no range of "
+            "its training conditions, and the runtime cannot flag conditions outside it"
+        )
     console.print(f"wrote {result.folder}")
 
 

@@ -12,16 +12,29 @@ no ``sample`` graph (its Gamma variates' shapes depend on the condition): the ru
 it exactly from ``params.onnx`` with :class:`zoo.sim.MMSGED`, and its samples agree with the
 torch model's in distribution only.
 
+Conditions unlike the training data are flagged (:mod:`zoo.condition_range`): where the
+export records the training conditions' range, every call that takes conditions scores them,
+and the model's ``out_of_range`` policy says what a condition beyond it gets: ``"warn"`` (once
+per model, the default), ``"raise"`` or ``"ignore"``.
+
 Example:
     >>> model = DensityModel.load("export/gmm.quickstart")  # doctest: +SKIP
     >>> model.log_prob(x, eps)  # (B, *C), (B, K) -> (B,)  # doctest: +SKIP
 """
 
-__all__ = ["DensityModel", "check_manifest", "timings"]
+__all__ = [
+    "OUT_OF_RANGE_POLICIES",
+    "DensityModel",
+    "OutOfRangeError",
+    "OutOfRangeWarning",
+    "check_manifest",
+    "timings",
+]
 
 import hashlib
 import json
 import time
+import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -29,7 +42,21 @@ from typing import Any
 import numpy as np
 import onnxruntime as ort
 
+from zoo.condition_range import MARGIN, ConditionRange
 from zoo.errors import ChecksumError, InputError
+
+OUT_OF_RANGE_POLICIES = ("warn", "raise", "ignore")
+r"""What a condition beyond the training range gets: a warning (once per model), an error,
+or nothing."""
+
+
+class OutOfRangeError(InputError):
+    r"""Conditions lie outside the training data and the model's policy is ``"raise"``."""
+
+
+class OutOfRangeWarning(UserWarning):
+    r"""Conditions lie outside the training data: the density there is a guess."""
+
 
 EXPORT_FORMAT = "aleatoric-zoo/export/1"
 MANIFEST = "manifest.json"
@@ -84,6 +111,12 @@ def check_manifest(manifest: Any, where: str = MANIFEST) -> None:
                     "normal",
                 ):
                     fail(f"noise {spec!r} is neither uniform nor normal")
+    condition_range = manifest.get("condition_range")
+    if condition_range is not None:
+        try:
+            ConditionRange.from_json(condition_range)
+        except (KeyError, TypeError, ValueError):
+            fail("condition_range is not a range of the training conditions")
 
 
 def _read_manifest(folder: Path) -> dict[str, Any]:
@@ -150,12 +183,22 @@ class DensityModel:
         folder: The export folder.
         manifest: Its manifest.
         sessions: One session per graph.
+        out_of_range: The policy for conditions beyond the training range, one of
+            :data:`OUT_OF_RANGE_POLICIES`.
     """
 
     def __init__(
-        self, folder: Path, manifest: dict[str, Any], sessions: dict[str, ort.InferenceSession]
+        self,
+        folder: Path,
+        manifest: dict[str, Any],
+        sessions: dict[str, ort.InferenceSession],
+        out_of_range: str = "warn",
     ) -> None:
         self.folder, self.manifest, self.sessions = folder, manifest, sessions
+        self.out_of_range_policy = out_of_range
+        recorded = manifest.get("condition_range")
+        self.condition_range = None if recorded is None else ConditionRange.from_json(recorded)
+        self._warned = False
         self.family: str = manifest["family"]
         self.model_id: str = manifest["model_id"]
         self.K: int = manifest["K"]
@@ -175,21 +218,31 @@ class DensityModel:
         }
 
     @classmethod
-    def load(cls, path: str | Path, threads: int = 1) -> "DensityModel":
+    def load(
+        cls, path: str | Path, threads: int = 1, out_of_range: str = "warn"
+    ) -> "DensityModel":
         r"""Opens an export folder.
 
         Arguments:
             path: A folder written by ``zoo export --onnx``.
             threads: onnxruntime's intra-op threads per graph; one suits an estimator that
                 runs one model per core.
+            out_of_range: What conditions beyond the training range get, one of
+                :data:`OUT_OF_RANGE_POLICIES`; the attribute ``out_of_range_policy``
+                changes it later.
 
         Raises:
-            InputError: The folder, its manifest or a graph is missing or unreadable, or a
-                graph is not the one its manifest describes.
+            InputError: The folder, its manifest or a graph is missing or unreadable, a graph
+                is not the one its manifest describes, or the policy is not one of them.
             ChecksumError: A graph does not match the sha256 in the manifest.
         """
         if not isinstance(threads, int) or threads < 1:
             raise InputError(f"threads must be a positive integer, got {threads!r}")
+        if out_of_range not in OUT_OF_RANGE_POLICIES:
+            raise InputError(
+                f"out_of_range must be one of {', '.join(OUT_OF_RANGE_POLICIES)}, "
+                f"got {out_of_range!r}"
+            )
         folder = Path(path)
         manifest = _read_manifest(folder)
         sessions = {}
@@ -208,7 +261,7 @@ class DensityModel:
             if meta.get("graph") != name or meta.get("model_id") != manifest["model_id"]:
                 raise InputError(f"{file} is not the {name} graph of {manifest['model_id']}")
             sessions[name] = session
-        return cls(folder, manifest, sessions)
+        return cls(folder, manifest, sessions, out_of_range)
 
     @property
     def graphs(self) -> tuple[str, ...]:
@@ -246,7 +299,47 @@ class DensityModel:
         return array
 
     def _condition(self, x: Any) -> np.ndarray:
-        return self._array(x, "condition", self.condition_shape)
+        x = self._array(x, "condition", self.condition_shape)
+        if self.condition_range is not None and self.out_of_range_policy != "ignore":
+            self._check_range(x)
+        return x
+
+    def _check_range(self, x: np.ndarray) -> None:
+        if self.out_of_range_policy == "warn" and self._warned:
+            return
+        excess = self.condition_range.excess(x)
+        flagged = excess > MARGIN
+        if not flagged.any():
+            return
+        message = (
+            f"{int(flagged.sum())} of {len(x)} conditions lie outside the training data of "
+            f"{self.model_id}, up to {excess.max():.3g} widths of its range beyond it: its "
+            "density there is a guess"
+        )
+        if self.out_of_range_policy == "raise":
+            raise OutOfRangeError(message)
+        self._warned = True
+        warnings.warn(
+            f"{message} (warned once; out_of_range='raise' or 'ignore' to change)",
+            OutOfRangeWarning,
+            stacklevel=4,
+        )
+
+    def out_of_range(self, x: Any) -> np.ndarray:
+        r"""How far each condition :math:`(B, *C)` lies outside the training data
+        :math:`(B,)`: in widths of the training range beyond it of its farthest summary
+        feature, 0 inside (:class:`~zoo.condition_range.ConditionRange`); a
+        condition is flagged beyond :data:`~zoo.condition_range.MARGIN`.
+
+        Raises:
+            InputError: The export records no range of its training conditions.
+        """
+        if self.condition_range is None:
+            raise InputError(
+                f"{self.folder} records no range of its training conditions; export the run "
+                "again with its dataset in place"
+            )
+        return self.condition_range.excess(self._array(x, "condition", self.condition_shape))
 
     def _residual(self, eps: Any, rows: int | None) -> np.ndarray:
         eps = self._array(eps, "residual", (self.K,))

@@ -21,6 +21,8 @@ import onnxruntime as ort
 import torch
 
 from zoo.checkpoint import MODEL, load_config, load_model
+from zoo.condition_range import ConditionRange
+from zoo.data import Dataset
 from zoo.errors import InputError
 from zoo.export.manifest import (
     EXPORT_FORMAT,
@@ -143,6 +145,24 @@ def _probe(
     return comparison, expected
 
 
+def condition_range(config: dict[str, Any], image: bool) -> dict[str, Any] | None:
+    r"""The range of the run's training conditions (:mod:`zoo.condition_range`), read shard
+    by shard from its dataset; ``None`` where that dataset is no longer where it was trained,
+    or is another build of it."""
+    dataset = config.get("dataset", {})
+    folder = dataset.get("folder")
+    if folder is None or not (Path(folder) / "manifest.json").is_file():
+        return None
+    if sha256_file(Path(folder) / "manifest.json") != dataset.get("manifest_sha256"):
+        return None
+    split = Dataset.open(Path(folder), verify=False).split("train")
+    try:
+        batches = (batch["condition"] for batch in split.batches())
+        return ConditionRange.from_batches(batches, image).to_json()
+    finally:
+        split.close()
+
+
 def _export_graph(
     model: DensityModel,
     spec: GraphSpec,
@@ -196,6 +216,9 @@ def export_run(run: Path, out: Path | None = None) -> ExportResult:
     Returns:
         The export folder and its manifest.
 
+    The manifest records the range of the training conditions where the run's dataset is
+    still in place (:func:`condition_range`), for the runtime to flag conditions beyond it.
+
     Raises:
         InputError: ``run`` is not a trained run folder, or ``out`` exists and is not an
             export folder.
@@ -206,6 +229,7 @@ def export_run(run: Path, out: Path | None = None) -> ExportResult:
     model = load_model(run)
     out = Path(out) if out is not None else Path("export") / config["model_id"]
     entry = model_entry(model, config, run, sha256_file(run / MODEL), OPSET)
+    entry["condition_range"] = condition_range(config, model.spec.is_image)
     # The float64 twin is the reference that parity judges both float32 evaluations by.
     references = {spec.name: spec for spec in graph_specs(copy.deepcopy(model).double())}
     partial = _prepare(out)

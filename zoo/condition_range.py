@@ -1,0 +1,135 @@
+r"""How far conditions lie outside the training data: summary features and their range.
+
+A density is learned where the training conditions were; beyond them it is a guess, and a
+condition far outside (``1e30``, an image of another scale) can turn into a confident density
+or :math:`-\infty` without a word. An export records the range of the training conditions'
+summary features, and :class:`ConditionRange` scores new conditions against it:
+
+- vector conditions :math:`(B, C)`: each feature itself;
+- images :math:`(B, H, W)`: each image's mean, standard deviation, minimum and maximum over
+  its pixels, which a change of scale, offset or contrast moves.
+
+The score of a condition is how far its farthest feature lies beyond the training range, in
+widths of that feature's training range (0 inside the range); it is flagged beyond
+:data:`MARGIN`. Widths rather than standard deviations: a held-out condition of the training
+distribution passes a sample's extremes now and then, by a small fraction of the range but by
+a good part of a deviation where a feature's extremes are rare (an image's maximum). numpy
+only: the runtime imports it.
+"""
+
+__all__ = ["IMAGE_FEATURES", "MARGIN", "ConditionRange", "summary_features"]
+
+from collections.abc import Iterable
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+
+IMAGE_FEATURES = ("mean", "std", "min", "max")
+r"""The summary features of an image condition, over its pixels."""
+
+MARGIN = 0.25
+r"""Widths of a feature's training range beyond it before a condition is flagged: held-out
+conditions of the training distribution fall just outside a sample's extremes now and then,
+and should not be flagged for it."""
+
+
+def summary_features(x: np.ndarray, image: bool) -> np.ndarray:
+    r"""The summary features :math:`(B, F)` float64 of conditions :math:`(B, *C)`: the
+    conditions flattened, or per image :data:`IMAGE_FEATURES`."""
+    x = np.asarray(x)
+    if not x.size:
+        return np.zeros((len(x), len(IMAGE_FEATURES) if image else int(np.prod(x.shape[1:]))))
+    if not image:
+        return x.reshape(len(x), -1).astype(np.float64)
+    # In float64, whose squares of float32 pixels cannot overflow.
+    pixels = x.reshape(len(x), -1).astype(np.float64)
+    # Sums as dot products, into a preallocated array: a batch-1 call in an estimator's loop
+    # pays microseconds for them, against tens for numpy's reductions along an axis.
+    ones = np.ones(pixels.shape[1], dtype=pixels.dtype)
+    features = np.empty((len(pixels), len(IMAGE_FEATURES)))
+    features[:, 0] = pixels @ ones
+    features[:, 1] = (pixels * pixels) @ ones
+    features[:, :2] /= pixels.shape[1]
+    features[:, 1] = np.sqrt(np.maximum(features[:, 1] - features[:, 0] ** 2, 0.0))
+    features[:, 2], features[:, 3] = pixels.min(1), pixels.max(1)
+    return features
+
+
+@dataclass(frozen=True)
+class ConditionRange:
+    r"""The range of the training conditions' summary features.
+
+    Arguments:
+        image: Whether the conditions are images (summarised per image).
+        names: The features' names.
+        lower: Their training minima.
+        upper: Their training maxima.
+        std: Their training standard deviations.
+        rows: The training conditions summarised.
+    """
+
+    image: bool
+    names: tuple[str, ...]
+    lower: tuple[float, ...]
+    upper: tuple[float, ...]
+    std: tuple[float, ...]
+    rows: int
+
+    @classmethod
+    def from_batches(cls, batches: Iterable[np.ndarray], image: bool) -> "ConditionRange":
+        r"""The range of conditions given batch by batch, holding one batch at a time.
+
+        Raises:
+            ValueError: No conditions.
+        """
+        rows, total, squares = 0, 0.0, 0.0
+        lower = upper = None
+        for batch in batches:
+            features = summary_features(batch, image)
+            if not len(features):
+                continue
+            rows += len(features)
+            total = total + features.sum(0)
+            squares = squares + (features**2).sum(0)
+            low, high = features.min(0), features.max(0)
+            lower = low if lower is None else np.minimum(lower, low)
+            upper = high if upper is None else np.maximum(upper, high)
+        if lower is None or upper is None:
+            raise ValueError("no conditions to take the range of")
+        mean = total / rows
+        std = np.sqrt(np.maximum(squares / rows - mean**2, 0.0))
+        names = IMAGE_FEATURES if image else tuple(f"x{i}" for i in range(len(lower)))
+        return cls(image, names, *(tuple(map(float, v)) for v in (lower, upper, std)), rows)
+
+    @classmethod
+    def from_json(cls, value: dict[str, Any]) -> "ConditionRange":
+        r"""The range as :meth:`to_json` wrote it."""
+        return cls(
+            bool(value["image"]),
+            tuple(value["names"]),
+            *(tuple(float(v) for v in value[key]) for key in ("lower", "upper", "std")),
+            int(value["rows"]),
+        )
+
+    def to_json(self) -> dict[str, Any]:
+        r"""The range as a JSON object."""
+        return {**asdict(self), "margin": MARGIN}
+
+    def excess(self, x: np.ndarray) -> np.ndarray:
+        r"""How far each condition :math:`(B, *C)` lies outside the range :math:`(B,)`: the
+        largest excess of a feature beyond it, in widths of that feature's training range
+        (in units of its value's size where it never varied); 0 inside,
+        :math:`+\infty` for a condition with a non-finite feature."""
+        features = summary_features(x, self.image)
+        beyond = np.maximum(self._lower - features, features - self._upper) / self._scale
+        # NaN features (of an infinite pixel, say) compare false with everything.
+        beyond[~np.isfinite(features)] = np.inf
+        return np.maximum(beyond.max(axis=1), 0.0)
+
+    def __post_init__(self) -> None:
+        lower, upper = np.asarray(self.lower, np.float64), np.asarray(self.upper, np.float64)
+        # A feature that never varied is scaled by the size of its value instead.
+        scale = np.where(upper > lower, upper - lower, np.maximum(np.abs(upper), 1.0))
+        for name, value in (("_lower", lower), ("_upper", upper), ("_scale", scale)):
+            object.__setattr__(self, name, value)
