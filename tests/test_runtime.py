@@ -405,7 +405,7 @@ def test_conditions_outside_the_training_data_are_flagged(built):
     image = DensityModel.load(exported["gmm-image"].folder)
     surfaces = Dataset.open(folders["image"]).split("test").load()["condition"]
     assert (image.out_of_range(surfaces) <= MARGIN).all()
-    assert (image.out_of_range(surfaces * 255) > 10).all()
+    assert (image.out_of_range(surfaces * 255) > MARGIN).all()
 
 
 def test_an_export_without_its_dataset_records_no_range(built, tmp_path, capsys):
