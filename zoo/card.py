@@ -32,6 +32,32 @@ r"""The card's name in an export folder, which makes the folder a model reposito
 
 BENCH = "bench.json"
 
+
+def _details(family: str, config: dict[str, Any], training: dict[str, Any]) -> list[str]:
+    r"""The card's lines on the family and its training: an ensemble's members instead."""
+    if family == "ensemble":
+        members = ", ".join(
+            f"`{member['model_id']}` (seed {member['seed']}, weight {weight:.3f})"
+            for member, weight in zip(
+                training["members"], config["hyperparameters"]["weights"], strict=True
+            )
+        )
+        return [
+            f"- Family: `{family}` of {len(training['members'])} members, {training['weights']} "
+            f"weights: {members}",
+            f"- Not trained itself: its members' runs combined by `zoo ensemble`, aleatoric-zoo "
+            f"{config['code_version']}",
+        ]
+    return [
+        f"- Family: `{family}`; hyper-parameters: "
+        + ", ".join(f"{k} = {v}" for k, v in config["hyperparameters"].items()),
+        f"- Training: AdamW, peak rate {training['learning_rate']:g}, batch "
+        f"{training['batch_size']}, weight decay {training['weight_decay']:g}, at most "
+        f"{training['max_epochs']} epochs, seed {config['seed']}, aleatoric-zoo "
+        f"{config['code_version']}",
+    ]
+
+
 _FAMILY_TEXT = {
     "fixed-gaussian": "one Gaussian, with a uniform background if fitted with one, for every "
     "condition: the current practice the learned families are compared with",
@@ -45,6 +71,8 @@ _FAMILY_TEXT = {
     "weights and an optional uniform background over the residual bounds",
     "flow": "a conditional normalising flow (RealNVP affine or rational-quadratic spline "
     "couplings; stacked monotone splines at K = 1)",
+    "ensemble": "a deep ensemble, the weighted mixture of its members' densities, whose "
+    "disagreement is its epistemic score",
 }
 
 
@@ -177,15 +205,12 @@ def model_card(run: Path, export: Path | None = None) -> str:
         "",
         "## Model details",
         "",
-        f"- Family: `{family}`; hyper-parameters: "
-        + ", ".join(f"{k} = {v}" for k, v in config["hyperparameters"].items()),
+        *_details(family, config, training),
         f"- Weights: {_parameters(run / MODEL):,} in `{MODEL}` (safetensors)",
-        f"- Training: AdamW, peak rate {training['learning_rate']:g}, batch "
-        f"{training['batch_size']}, weight decay {training['weight_decay']:g}, at most "
-        f"{training['max_epochs']} epochs, seed {config['seed']}, aleatoric-zoo "
-        f"{config['code_version']}",
     ]
-    if trained:
+    if trained and family == "ensemble":
+        lines.append(f"- Validation NLL {trained[-1]['val_nll']:.4f} nats")
+    elif trained:
         best = min(trained, key=lambda row: row["val_nll"])
         lines.append(
             f"- Trained {trained[-1]['epoch']} epochs in {trained[-1]['seconds'] / 60:.1f} "

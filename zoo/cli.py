@@ -208,6 +208,29 @@ def export_command(
     console.print(f"wrote {result.folder}")
 
 
+@app.command("ensemble")
+def ensemble_command(
+    runs: Annotated[list[Path], typer.Argument(help="Two or more finished runs of one dataset.")],
+    out: Annotated[Path, typer.Option(help="The ensemble's run folder.")],
+    weights: Annotated[
+        str, typer.Option(help="equal, or fitted by EM on the validation split.")
+    ] = "equal",
+    model_id: Annotated[
+        str | None, typer.Option(help="Its name in cards and exports [ensemble.<dataset>].")
+    ] = None,
+) -> None:
+    r"""Combine finished runs into an ensemble run, which eval, export and fly take."""
+    from zoo.ensemble import make_ensemble
+
+    result = make_ensemble(runs, out, weights=weights, model_id=model_id)
+    members = ", ".join(f"{nll:.4f}" for nll in result.member_val_nll)
+    console.print(
+        f"{result.folder}: {len(result.weights)} members, weights "
+        f"{', '.join(f'{w:.3f}' for w in result.weights)}; validation NLL {result.val_nll:.4f} "
+        f"(members {members})"
+    )
+
+
 @app.command("bench")
 def bench_command(
     export: Annotated[Path, typer.Argument(help="An export folder written by zoo export.")],

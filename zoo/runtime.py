@@ -481,6 +481,36 @@ class DensityModel:
         names = [output["name"] for output in self.manifest["graphs"]["params"]["outputs"]]
         return dict(zip(names, outputs, strict=True))
 
+    def member_log_prob(self, x: Any, eps: Any) -> np.ndarray:
+        r"""An ensemble's members' log densities :math:`(B, M)` of residuals :math:`(B, K)`."""
+        x = self._condition(x)
+        graph = "member_log_prob"
+        return self._run(graph, {"condition": x, "residual": self._residual(eps, len(x))})[0]
+
+    def disagreement(self, x: Any, eps: Any) -> np.ndarray:
+        r"""An ensemble's disagreement at residuals :math:`(B,)`: the standard deviation of its
+        members' log densities there, in nats (0 where every member agrees; :math:`+\infty`
+        where some but not all give zero density)."""
+        terms = self.member_log_prob(x, eps).astype(np.float64)
+        finite = np.isfinite(terms)
+        with np.errstate(invalid="ignore"):
+            spread = terms.std(-1)
+        return np.where(finite.all(-1), spread, np.where(finite.any(-1), np.inf, 0.0))
+
+    def epistemic(
+        self, x: Any, n: int = 64, seed: int | np.random.Generator | None = None
+    ) -> np.ndarray:
+        r"""An ensemble's epistemic uncertainty at conditions :math:`(B,)`: the mutual
+        information in nats between the member and the residual, estimated from ``n``
+        residuals drawn from the ensemble per condition (the ``epistemic`` graph). It grows
+        where the members, trained alike, disagree: away from the training data."""
+        x = self._condition(x)
+        _check_counts(len(x), n)
+        if "epistemic" not in self.sessions:
+            raise InputError(f"the {self.family} family has no epistemic graph: not an ensemble")
+        residual = self.sample(x, n, seed)
+        return self._run("epistemic", {"condition": x, "residual": residual})[0]
+
     def bin_probs(self, x: Any) -> np.ndarray:
         r"""The discretized family's bin probabilities :math:`(B, N, \dots, N)` over the
         bounds, row-major."""

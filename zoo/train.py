@@ -193,6 +193,8 @@ def train(
             exists (without ``resume``) or was trained with other settings.
         TrainingDiverged: The loss became non-finite.
     """
+    if family == "ensemble":
+        raise InputError("an ensemble is not trained: combine trained runs with zoo ensemble")
     rank, world = _world()
     data = Dataset.open(dataset, root=root)
     model_id = model_id or f"{family}.{data.manifest['name']}"

@@ -126,7 +126,7 @@ def probe_inputs(
             _conditions(model, conditions, far, generator),
             _residuals(model, batch // conditions, out_of_bounds, generator),
         )
-    if spec.name in ("set_log_prob", "encoded_set_log_prob"):
+    if spec.name in ("set_log_prob", "encoded_set_log_prob", "epistemic"):
         conditions = 10 if batch >= 100 else 1
         residuals = _residuals(model, batch, out_of_bounds, generator)
         condition = _conditions(model, conditions, far, generator)
@@ -142,7 +142,7 @@ def probe_inputs(
             *model.noise(rows, n, generator),
         )
     condition = _conditions(model, batch, far, generator)
-    if spec.name == "log_prob":
+    if spec.name in ("log_prob", "member_log_prob"):
         return condition, _residuals(model, batch, out_of_bounds, generator)
     return (condition,)
 

@@ -12,12 +12,15 @@ __all__ = [
     "BinProbs",
     "Encode",
     "EncodedSetLogProb",
+    "Epistemic",
     "GraphSpec",
     "GridLogProb",
     "LogProb",
+    "MemberLogProb",
     "NoiseSpec",
     "Params",
     "SampleBins",
+    "SampleEnsemble",
     "SampleMixture",
     "SampleNormal",
     "SetLogProb",
@@ -114,6 +117,23 @@ class EncodedSetLogProb(_Wrapper):
         return self.model.encoded_set_log_prob(features, residual)
 
 
+class MemberLogProb(_Wrapper):
+    r"""``member_log_prob(condition, residual)`` of an ensemble: each member's log density,
+    :math:`(B, *C)`, :math:`(B, K)` to :math:`(B, M)`."""
+
+    def forward(self, condition: Tensor, residual: Tensor) -> Tensor:
+        return self.model.member_log_prob(condition, residual)
+
+
+class Epistemic(_Wrapper):
+    r"""``epistemic(condition, residual)`` of an ensemble: the mutual information between the
+    member and the residual, from each condition's residuals :math:`(B, G, K)` drawn from the
+    ensemble, to :math:`(B,)`."""
+
+    def forward(self, condition: Tensor, residual: Tensor) -> Tensor:
+        return self.model.epistemic(condition, residual)
+
+
 class Params(_Wrapper):
     r"""``params(condition)``: the mixture outputs of one entry of :data:`PARAMS` in order."""
 
@@ -157,26 +177,35 @@ class SampleBins(_Wrapper):
         return self.model.sample_from_noise(condition, u, v)
 
 
-def _noise(family: str, K: int) -> tuple[type[_Wrapper] | None, tuple[NoiseSpec, ...]]:
-    r"""The sample wrapper of a family and its noise, as the family's ``noise`` draws it; no
-    wrapper for the MV-SGED mixture, whose Gamma variates' shapes depend on the condition."""
-    per_row, per_dimension = ("batch", "samples"), ("batch", "samples", K)
-    if family in ("gaussian", "flow"):
-        return SampleNormal, (NoiseSpec("z", "normal", per_dimension),)
-    if family in ("gmm", "fixed-gaussian"):
-        return SampleMixture, (
-            NoiseSpec("u", "uniform", per_row),
-            NoiseSpec("z", "normal", per_dimension),
-            NoiseSpec("v", "uniform", per_dimension),
-        )
-    if family == "discretized":
-        return SampleBins, (
-            NoiseSpec("u", "uniform", per_row),
-            NoiseSpec("v", "uniform", per_dimension),
-        )
-    if family == "sged-mixture":
+class SampleEnsemble(_Wrapper):
+    r"""``sample(condition, u, v, z)`` of an ensemble: the member uniform :math:`(B, n)`, and
+    every member's uniforms and normals side by side :math:`(B, n, \cdot)`."""
+
+    def forward(self, condition: Tensor, u: Tensor, v: Tensor, z: Tensor) -> Tensor:
+        return self.model.sample_from_noise(condition, u, v, z)
+
+
+SAMPLERS = {
+    ("z",): SampleNormal,
+    ("u", "z", "v"): SampleMixture,
+    ("u", "v"): SampleBins,
+    ("u", "v", "z"): SampleEnsemble,
+}
+r"""The sample wrapper of each order of noise inputs."""
+
+
+def _noise(model: DensityModel) -> tuple[type[_Wrapper] | None, tuple[NoiseSpec, ...]]:
+    r"""The sample wrapper of a model and its noise, as its ``noise`` draws it; none for a
+    family that does not sample from noise (the MV-SGED mixture, whose Gamma variates' shapes
+    depend on the condition)."""
+    layout = model.noise_layout
+    if not layout:
         return None, ()
-    raise ValueError(f"no graphs for family {family!r}")
+    noise = tuple(
+        NoiseSpec(name, distribution, ("batch", "samples", *((columns,) if columns else ())))
+        for name, distribution, columns in layout
+    )
+    return SAMPLERS[tuple(name for name, _, _ in layout)], noise
 
 
 def graph_specs(model: DensityModel) -> list[GraphSpec]:
@@ -184,14 +213,12 @@ def graph_specs(model: DensityModel) -> list[GraphSpec]:
 
     Every family has ``log_prob``, ``grid_log_prob``, ``set_log_prob``, ``encode`` and
     ``encoded_set_log_prob``, and every family but the MV-SGED mixture ``sample``; the mixture
-    families add ``params`` and the discretized family ``bin_probs``.
-
-    Raises:
-        ValueError: A family without graphs.
+    families add ``params``, the discretized family ``bin_probs`` and an ensemble
+    ``member_log_prob`` and ``epistemic``.
     """
     K, shape = model.K, tuple(model.spec.condition_shape)
     condition = TensorSpec("condition", ("batch", *shape))
-    sampler, noise = _noise(model.family, K)
+    sampler, noise = _noise(model)
     specs = [
         GraphSpec(
             "log_prob",
@@ -255,6 +282,23 @@ def graph_specs(model: DensityModel) -> list[GraphSpec]:
         names = PARAMS["sged" if model.family == "sged-mixture" else "ldl"]
         outputs = tuple(TensorSpec(name, shapes[name]) for name in names)
         specs.append(GraphSpec("params", Params(model, names), (condition,), outputs))
+    if hasattr(model, "member_log_prob"):
+        specs.append(
+            GraphSpec(
+                "member_log_prob",
+                MemberLogProb(model),
+                (condition, TensorSpec("residual", ("batch", K))),
+                (TensorSpec("log_prob", ("batch", len(model.members))),),
+            )
+        )
+        specs.append(
+            GraphSpec(
+                "epistemic",
+                Epistemic(model),
+                (condition, TensorSpec("residual", ("batch", "grid", K))),
+                (TensorSpec("epistemic", ("batch",)),),
+            )
+        )
     if hasattr(model, "bin_probs"):
         bins = ("batch", *(model.bins,) * K)
         specs.append(

@@ -8,6 +8,7 @@ r"""The model families and the condition encoders they share.
 | ``discretized`` | :class:`~zoo.models.discretized.Discretized` | Discretized |
 | ``flow`` | :class:`~zoo.models.flow.Flow` | Generative NF |
 | ``sged-mixture`` | :class:`~zoo.models.sged_mixture.SGEDMixture` | (the simulator's MV-SGED) |
+| ``ensemble`` | :class:`~zoo.models.ensemble.Ensemble` | (deep ensembles of any of them) |
 """
 
 __all__ = ["FAMILIES", "DataSpec", "DensityModel", "family_class"]
@@ -23,6 +24,7 @@ FAMILIES = {
     "discretized": "zoo.models.discretized:Discretized",
     "flow": "zoo.models.flow:Flow",
     "sged-mixture": "zoo.models.sged_mixture:SGEDMixture",
+    "ensemble": "zoo.models.ensemble:Ensemble",
 }
 
 

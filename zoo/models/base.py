@@ -150,6 +150,14 @@ class DensityModel(nn.Module):
         r""":meth:`log_prob`, so that wrappers such as DistributedDataParallel can call it."""
         return self.log_prob(x, eps)
 
+    @property
+    def noise_layout(self) -> tuple[tuple[str, str, int], ...]:
+        r"""The random inputs of :meth:`sample_from_noise` in order: name, ``uniform`` on
+        :math:`[0, 1)` or standard ``normal``, and columns (0 for one draw per sample,
+        :math:`(B, n)`; else :math:`(B, n, \text{columns})`). Empty for a family that does not
+        sample from noise."""
+        return ()
+
     def noise(
         self, batch: int, n: int, generator: torch.Generator | None = None
     ) -> tuple[Tensor, ...]:

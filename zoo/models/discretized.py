@@ -184,6 +184,10 @@ class Discretized(DensityModel):
         inside = ((eps >= self.lower) & (eps <= self.upper)).all(dim=-1)
         return torch.where(inside, log_p - torch.log(self.bin_width).sum(), -torch.inf)
 
+    @property
+    def noise_layout(self) -> tuple[tuple[str, str, int], ...]:
+        return (("u", "uniform", 0), ("v", "uniform", self.K))
+
     def noise(
         self, batch: int, n: int, generator: torch.Generator | None = None
     ) -> tuple[Tensor, Tensor]:

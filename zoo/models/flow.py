@@ -325,6 +325,10 @@ class Flow(DensityModel):
         # (C, 1, F) features broadcast over each condition's own G residuals.
         return self._base_log_prob(*self._latent(h.unsqueeze(1), self.standardise(eps)))
 
+    @property
+    def noise_layout(self) -> tuple[tuple[str, str, int], ...]:
+        return (("z", "normal", self.K),)
+
     def noise(self, batch: int, n: int, generator: torch.Generator | None = None) -> tuple[Tensor]:
         r"""Standard normal latents :math:`(B, n, K)`."""
         like = self.residual_mean

@@ -61,6 +61,10 @@ class Gaussian(DensityModel):
         parameters = (t.unsqueeze(1) for t in self._gaussian(h))
         return ldl_log_prob(self.standardise(eps), *parameters) + self.log_jacobian()
 
+    @property
+    def noise_layout(self) -> tuple[tuple[str, str, int], ...]:
+        return (("z", "normal", self.K),)
+
     def noise(self, batch: int, n: int, generator: torch.Generator | None = None) -> tuple[Tensor]:
         r"""Standard normal ``z`` :math:`(B, n, K)`."""
         std = self.residual_std

@@ -69,6 +69,10 @@ class LDLMixture(BackgroundMixture):
         terms = log_weight[..., :N] + ldl_log_prob(z, mean, lower_raw, log_d) + self.log_jacobian()
         return self._mix(terms, log_weight, eps)
 
+    @property
+    def noise_layout(self) -> tuple[tuple[str, str, int], ...]:
+        return (("u", "uniform", 0), ("z", "normal", self.K), ("v", "uniform", self.K))
+
     def noise(
         self, batch: int, n: int, generator: torch.Generator | None = None
     ) -> tuple[Tensor, Tensor, Tensor]:

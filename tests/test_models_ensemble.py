@@ -1,0 +1,172 @@
+"""Ensembles: the mixture of members, its samples and params, export, runtime, bad input."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+from densities import cell_masses, chi_square_pvalue
+from export_cases import CASES, exports
+from scipy.stats import multivariate_normal
+
+from zoo.card import write_model_card
+from zoo.checkpoint import load_model
+from zoo.cli import run
+from zoo.data import Dataset
+from zoo.ensemble import fit_weights, make_ensemble
+from zoo.errors import InputError
+from zoo.evaluate import evaluate_run
+from zoo.export import export_run
+from zoo.models.ensemble import GaussianEnsemble
+from zoo.runtime import DensityModel
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    return exports(tmp_path_factory)
+
+
+def _run(built, case):
+    return built[1][case].manifest["run"]["folder"]
+
+
+@pytest.fixture(scope="module")
+def ensembles(built, tmp_path_factory):
+    r"""A Gaussian ensemble (gmm + gaussian, fitted weights) and one of any families (gmm,
+    flow, discretized), as runs and exports."""
+    root = tmp_path_factory.mktemp("ensembles")
+    members = {"gaussian": ("gmm", "gaussian"), "any": ("gmm", "flow", "discretized")}
+    out = {}
+    for name, cases in members.items():
+        runs = [_run(built, case) for case in cases]
+        weights = "fitted" if name == "gaussian" else "equal"
+        result = make_ensemble(runs, root / "runs" / name, weights=weights)
+        out[name] = (result, export_run(result.folder, root / "export" / name))
+    return out
+
+
+def _test_rows(built, rows=40):
+    test = Dataset.open(built[0][CASES["gmm"][0]]).split("test").load()
+    return torch.from_numpy(test["condition"][:rows]), torch.from_numpy(test["residual"][:rows])
+
+
+@pytest.mark.parametrize("name", ["gaussian", "any"])
+def test_the_density_is_the_weighted_mixture_of_the_members(built, ensembles, name):
+    result, _ = ensembles[name]
+    ensemble = load_model(result.folder)
+    members = [load_model(member["run"]) for member in json.loads(
+        (result.folder / "config.json").read_text())["training"]["members"]]  # fmt: skip
+    x, eps = _test_rows(built)
+    with torch.no_grad():
+        terms = torch.stack([m.log_prob(x, eps) for m in members], -1)
+        want = torch.logsumexp(terms + torch.log(torch.tensor(result.weights)), -1)
+        np.testing.assert_allclose(ensemble.log_prob(x, eps), want, rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(ensemble.member_log_prob(x, eps), terms, rtol=1e-6)
+    assert sum(result.weights) == pytest.approx(1.0)
+    masses = cell_masses(ensemble.double(), x[:3].double())
+    np.testing.assert_allclose(masses.reshape(3, -1).sum(1), 1.0, atol=5e-3)
+
+
+def test_samples_follow_the_density(built, ensembles):
+    ensemble = load_model(ensembles["gaussian"][0].folder)
+    x, _ = _test_rows(built, rows=2)
+    generator = torch.Generator().manual_seed(0)
+    samples = ensemble.sample(x, 4000, generator).numpy()
+    masses = cell_masses(ensemble.double(), x.double())
+    for row in range(len(x)):
+        assert chi_square_pvalue(samples[row], masses[row], 2) > 1e-4
+
+
+def test_params_are_the_members_mixtures_side_by_side(built, ensembles):
+    ensemble = load_model(ensembles["gaussian"][0].folder)
+    assert isinstance(ensemble, GaussianEnsemble)
+    x, eps = _test_rows(built, rows=6)
+    with torch.no_grad():
+        params = {k: v.double().numpy() for k, v in ensemble.params(x).items()}
+        want = ensemble.log_prob(x, eps).numpy()
+    assert params["weight"].shape[1] == ensemble.components
+    np.testing.assert_allclose(params["weight"].sum(1) + params["background"], 1.0, rtol=1e-6)
+    volume = np.prod(np.subtract(ensemble.spec.upper, ensemble.spec.lower))
+    for row in range(len(x)):
+        density = params["background"][row] / volume + sum(
+            w * multivariate_normal(m, c).pdf(eps[row].numpy())
+            for w, m, c in zip(params["weight"][row], params["mean"][row],
+                               params["covariance"][row], strict=True)
+        )  # fmt: skip
+        assert np.log(density) == pytest.approx(want[row], abs=1e-4)
+
+
+def test_fitted_weights_maximise_the_likelihood():
+    rng = np.random.default_rng(0)
+    member_log_prob = torch.from_numpy(rng.normal(0, 1, (500, 3)) + [0.0, 0.5, -1.0])
+    weights = np.array(fit_weights(member_log_prob))
+
+    def likelihood(w):
+        return float(torch.logsumexp(member_log_prob + torch.log(torch.tensor(w)), -1).mean())
+
+    assert weights.sum() == pytest.approx(1.0) and weights[1] == weights.max()
+    best = likelihood(weights)
+    # Moves within the simplex: weights times exp(0.05 d), normalised.
+    for direction in ([1, -1, 0], [0, 1, -1], [1, 0, -1], [-1, 0, 1]):
+        moved = weights * np.exp(0.05 * np.array(direction))
+        assert likelihood(moved / moved.sum()) <= best + 1e-9
+
+
+def test_the_export_runs_in_the_runtime_with_the_epistemic_score(built, ensembles):
+    x, eps = (t.numpy() for t in _test_rows(built))
+    for name, (result, exported) in ensembles.items():
+        model = DensityModel.load(exported.folder)
+        ensemble = load_model(result.folder)
+        assert {"member_log_prob", "epistemic", "sample"} <= set(model.graphs)
+        assert ("params" in model.graphs) == (name == "gaussian")
+        with torch.no_grad():
+            want = ensemble.log_prob(torch.from_numpy(x), torch.from_numpy(eps)).numpy()
+        np.testing.assert_allclose(model.log_prob(x, eps), want, rtol=1e-4, atol=1e-4)
+        score = model.epistemic(x, 32, seed=0)
+        assert score.shape == (len(x),) and (score >= -1e-6).all()
+        assert (score <= -np.sum(np.multiply(result.weights, np.log(result.weights))) + 1e-5).all()
+        assert (model.disagreement(x, eps) >= 0).all()
+
+
+def test_identical_members_have_no_epistemic_uncertainty(built, tmp_path):
+    runs = [_run(built, "gmm")] * 2
+    result = make_ensemble(runs, tmp_path / "run")
+    model = DensityModel.load(export_run(result.folder, tmp_path / "export").folder)
+    x, eps = (t.numpy() for t in _test_rows(built, rows=10))
+    np.testing.assert_allclose(model.epistemic(x, 16, seed=1), 0.0, atol=1e-6)
+    np.testing.assert_allclose(model.disagreement(x, eps), 0.0, atol=1e-6)
+    metrics = evaluate_run(result.folder, plots=False)
+    assert np.isfinite(metrics["nll"]["nll"])
+    (card,) = write_model_card(result.folder, out=tmp_path / "card.md")
+    text = card.read_text()
+    assert "`ensemble` of 2 members, equal weights" in text and "weight 0.500" in text
+
+
+def test_bad_members_are_refused_in_one_line(built, tmp_path, capsys):
+    gmm = _run(built, "gmm")
+    for runs, message in [
+        ([gmm], "needs at least two member runs, got 1"),
+        ([gmm, _run(built, "gmm-image")], "the members of an ensemble share one dataset"),
+        ([gmm, _run(built, "flow-k1")], "share one dataset"),
+    ]:
+        with pytest.raises(InputError, match=message):
+            make_ensemble(runs, tmp_path / "out")
+    with pytest.raises(InputError, match="weights must be one of equal, fitted"):
+        make_ensemble([gmm, gmm], tmp_path / "out", weights="best")
+    unfinished = tmp_path / "unfinished"
+    shutil.copytree(_run(built, "gaussian"), unfinished)
+    state = json.loads((unfinished / "last.json").read_text())
+    (unfinished / "last.json").write_text(json.dumps({**state, "epoch": 1, "stale_epochs": 0}))
+    with pytest.raises(InputError, match="has not finished training"):
+        make_ensemble([gmm, unfinished], tmp_path / "out")
+    result = make_ensemble([gmm, gmm], tmp_path / "nested")
+    with pytest.raises(InputError, match="is an ensemble; give its members"):
+        make_ensemble([gmm, result.folder], tmp_path / "out")
+    with pytest.raises(InputError, match="already holds a run"):
+        make_ensemble([gmm, gmm], tmp_path / "nested")
+    assert run(["ensemble", str(gmm), "--out", str(tmp_path / "cli")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: ") and "\n" not in err and "at least two" in err
+    assert run(["train", str(built[0]["k2"]), "--family", "ensemble"]) == 2
+    assert "zoo ensemble" in capsys.readouterr().err
