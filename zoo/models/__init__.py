@@ -8,10 +8,10 @@ r"""The model families and the condition encoders they share.
 | ``discretized`` | :class:`~zoo.models.discretized.Discretized` | Discretized |
 | ``flow`` | :class:`~zoo.models.flow.Flow` | Generative NF |
 | ``sged-mixture`` | :class:`~zoo.models.sged_mixture.SGEDMixture` | (the simulator's MV-SGED) |
-| ``ensemble`` | :class:`~zoo.models.ensemble.Ensemble` | (deep ensembles of any of them) |
+| ``ensemble`` | :class:`~zoo.models.ensemble.Ensemble` | (made by ``zoo ensemble``) |
 """
 
-__all__ = ["FAMILIES", "DataSpec", "DensityModel", "family_class"]
+__all__ = ["COMBINED", "FAMILIES", "DataSpec", "DensityModel", "family_class"]
 
 import importlib
 
@@ -24,8 +24,11 @@ FAMILIES = {
     "discretized": "zoo.models.discretized:Discretized",
     "flow": "zoo.models.flow:Flow",
     "sged-mixture": "zoo.models.sged_mixture:SGEDMixture",
-    "ensemble": "zoo.models.ensemble:Ensemble",
 }
+r"""The families ``zoo train`` fits to a dataset."""
+
+COMBINED = {"ensemble": "zoo.models.ensemble:Ensemble"}
+r"""The families made of trained runs (``zoo ensemble``), not trained themselves."""
 
 
 def family_class(family: str) -> type[DensityModel]:
@@ -34,7 +37,8 @@ def family_class(family: str) -> type[DensityModel]:
     Raises:
         ValueError: An unknown family id.
     """
-    if family not in FAMILIES:
+    known = {**FAMILIES, **COMBINED}
+    if family not in known:
         raise ValueError(f"unknown family {family!r}; families: {', '.join(FAMILIES)}")
-    module, name = FAMILIES[family].split(":")
+    module, name = known[family].split(":")
     return getattr(importlib.import_module(module), name)
