@@ -100,18 +100,7 @@ class Ensemble(DensityModel):
         the information a residual gives about which member drew it: 0 where the members
         agree, at most :math:`-\sum_m w_m \log w_m` where they share no mass. A residual of
         zero density under every member adds 0."""
-        h = self.encode(x)
-        widths = [member.features for member in self.members]
-        joint = (
-            torch.stack(
-                [
-                    member.encoded_set_log_prob(features, eps)
-                    for member, features in zip(self.members, h.split(widths, -1), strict=True)
-                ],
-                -1,
-            )
-            + self.log_weight
-        )
+        joint = self._encoded_member_log_prob(self.encode(x), eps) + self.log_weight
         total = torch.logsumexp(joint, -1, keepdim=True)
         log_r = joint - total
         terms = torch.exp(log_r) * (log_r - self.log_weight)
@@ -127,16 +116,20 @@ class Ensemble(DensityModel):
         r"""The members' features side by side, :math:`(B, \sum_m F_m)`."""
         return torch.cat([member.encode(x) for member in self.members], -1)
 
-    def encoded_set_log_prob(self, h: Tensor, eps: Tensor) -> Tensor:
+    def _encoded_member_log_prob(self, h: Tensor, eps: Tensor) -> Tensor:
+        r"""Each member's ``encoded_set_log_prob`` from its share of the features,
+        :math:`(B, G, M)`."""
         widths = [member.features for member in self.members]
-        terms = torch.stack(
+        return torch.stack(
             [
                 member.encoded_set_log_prob(features, eps)
                 for member, features in zip(self.members, h.split(widths, -1), strict=True)
             ],
             -1,
         )
-        return torch.logsumexp(terms + self.log_weight, -1)
+
+    def encoded_set_log_prob(self, h: Tensor, eps: Tensor) -> Tensor:
+        return torch.logsumexp(self._encoded_member_log_prob(h, eps) + self.log_weight, -1)
 
     @property
     def noise_layout(self) -> tuple[tuple[str, str, int], ...]:
