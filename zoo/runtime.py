@@ -505,10 +505,9 @@ class DensityModel:
         residuals drawn from the ensemble per condition (the ``epistemic`` graph). It grows
         where the members, trained alike, disagree: away from the training data."""
         x = self._condition(x)
-        _check_counts(len(x), n)
         if "epistemic" not in self.sessions:
             raise InputError(f"the {self.family} family has no epistemic graph: not an ensemble")
-        residual = self.sample(x, n, seed)
+        residual = self._sample(x, self.noise(len(x), n, seed))
         return self._run("epistemic", {"condition": x, "residual": residual})[0]
 
     def bin_probs(self, x: Any) -> np.ndarray:

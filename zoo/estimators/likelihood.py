@@ -20,7 +20,7 @@ References:
     | Recursive Bayesian Estimation: Navigation and Tracking Applications (Bergman, 1999)
 """
 
-__all__ = ["FrameLikelihood", "LandmarkLikelihood", "informative_sum"]
+__all__ = ["FrameLikelihood", "LandmarkLikelihood", "informative_sum", "require_encoded"]
 
 import numpy as np
 
@@ -61,12 +61,7 @@ class LandmarkLikelihood:
             raise InputError(
                 f"{model.model_id} models K = {model.K} residuals; landmark matches have K = 2"
             )
-        missing = [graph for graph in GRAPHS if graph not in model.graphs]
-        if missing:
-            raise InputError(
-                f"{model.folder} has no {' or '.join(missing)} graph; export the run again "
-                "with zoo export --onnx"
-            )
+        require_encoded(model)
         self.model = model
 
     def check(self, condition_shape: tuple[int, ...]) -> None:
@@ -147,6 +142,21 @@ class FrameLikelihood:
         beyond its bounds everywhere) is left out (:func:`informative_sum`).
         """
         return informative_sum(self.per_landmark(hypotheses))
+
+
+def require_encoded(model: DensityModel) -> None:
+    r"""Checks that a model has the :data:`GRAPHS` that encode conditions once and score them
+    often.
+
+    Raises:
+        InputError: It lacks one (an export from before they existed).
+    """
+    missing = [graph for graph in GRAPHS if graph not in model.graphs]
+    if missing:
+        raise InputError(
+            f"{model.folder} has no {' or '.join(missing)} graph; export the run again "
+            "with zoo export --onnx"
+        )
 
 
 def informative_sum(terms: np.ndarray) -> np.ndarray:

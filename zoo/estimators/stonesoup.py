@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from zoo.errors import InputError, MissingExtra
-from zoo.estimators.likelihood import informative_sum
+from zoo.estimators.likelihood import informative_sum, require_encoded
 from zoo.runtime import DensityModel
 
 try:
@@ -41,8 +41,6 @@ except ImportError:
 Predict = Callable[[np.ndarray], np.ndarray]
 r"""Maps the mapped state components :math:`(M, N)` of :math:`N` states to the predicted
 measurements :math:`(L, N, K)`."""
-
-GRAPHS = ("encode", "encoded_set_log_prob")
 
 
 class LearnedMeasurementModel(MeasurementModel):
@@ -81,12 +79,7 @@ class LearnedMeasurementModel(MeasurementModel):
         super().__init__(*args, **kwargs)
         if isinstance(self.density, str | Path):
             self.density = DensityModel.load(self.density)
-        missing = [graph for graph in GRAPHS if graph not in self.density.graphs]
-        if missing:
-            raise InputError(
-                f"{self.density.folder} has no {' or '.join(missing)} graph; export the run "
-                "again with zoo export --onnx"
-            )
+        require_encoded(self.density)
         self._features = self.density.encode(self.conditions)
         self._rng = np.random.default_rng(self.seed)
 

@@ -59,7 +59,7 @@ class DensityModel(nn.Module):
     r"""A conditional density :math:`p(\epsilon \mid x)` over :math:`\mathbb{R}^K`.
 
     Subclasses set :attr:`family`, build their head on ``self.encoder`` (``self.features``
-    wide) and implement :meth:`log_prob`, :meth:`noise` and :meth:`sample_from_noise`.
+    wide) and implement :meth:`log_prob`, :attr:`noise_layout` and :meth:`sample_from_noise`.
 
     Arguments:
         spec: The dataset's shape.
@@ -161,8 +161,15 @@ class DensityModel(nn.Module):
     def noise(
         self, batch: int, n: int, generator: torch.Generator | None = None
     ) -> tuple[Tensor, ...]:
-        r"""The random inputs that :meth:`sample_from_noise` turns into ``n`` samples per row."""
-        raise NotImplementedError
+        r"""The random inputs that :meth:`sample_from_noise` turns into ``n`` samples per row,
+        drawn in the order and shapes of :attr:`noise_layout`."""
+        like = {"dtype": self.residual_std.dtype, "device": self.residual_std.device}
+        draws = []
+        for _, distribution, columns in self.noise_layout:
+            shape = (batch, n, columns) if columns else (batch, n)
+            draw = torch.rand if distribution == "uniform" else torch.randn
+            draws.append(draw(*shape, generator=generator, **like))
+        return tuple(draws)
 
     def sample_from_noise(self, x: Tensor, *noise: Tensor) -> Tensor:
         r"""Deterministic samples :math:`(B, n, K)` from conditions and :meth:`noise`."""

@@ -186,17 +186,9 @@ class Discretized(DensityModel):
 
     @property
     def noise_layout(self) -> tuple[tuple[str, str, int], ...]:
-        return (("u", "uniform", 0), ("v", "uniform", self.K))
-
-    def noise(
-        self, batch: int, n: int, generator: torch.Generator | None = None
-    ) -> tuple[Tensor, Tensor]:
         r"""Uniform ``u`` :math:`(B, n)` choosing the bin and uniform ``v`` :math:`(B, n, K)`
         placing the sample within it."""
-        like = {"device": self.lower.device, "dtype": self.lower.dtype}
-        u = torch.rand(batch, n, generator=generator, **like)
-        v = torch.rand(batch, n, self.K, generator=generator, **like)
-        return u, v
+        return (("u", "uniform", 0), ("v", "uniform", self.K))
 
     def sample_from_noise(self, x: Tensor, u: Tensor, v: Tensor) -> Tensor:
         r"""Raw residuals :math:`(B, n, K)`: the bin at which the cumulative probability, in

@@ -142,17 +142,6 @@ class Ensemble(DensityModel):
         normal = sum(max(c, 1) for layout in layouts for _, d, c in layout if d == "normal")
         return (("u", "uniform", 0), ("v", "uniform", uniform), ("z", "normal", normal))
 
-    def noise(
-        self, batch: int, n: int, generator: torch.Generator | None = None
-    ) -> tuple[Tensor, ...]:
-        like = {"dtype": self.log_weight.dtype, "device": self.log_weight.device}
-        draws = []
-        for _, distribution, columns in self.noise_layout:
-            shape = (batch, n, columns) if columns else (batch, n)
-            draw = torch.rand if distribution == "uniform" else torch.randn
-            draws.append(draw(*shape, generator=generator, **like))
-        return tuple(draws)
-
     def sample_from_noise(self, x: Tensor, u: Tensor, v: Tensor, z: Tensor) -> Tensor:
         r"""Every member's samples from its share of ``v`` and ``z``, and for each draw the
         member ``u`` picks: compare-and-count on the cumulative weights, a one-hot sum."""

@@ -327,15 +327,8 @@ class Flow(DensityModel):
 
     @property
     def noise_layout(self) -> tuple[tuple[str, str, int], ...]:
+        r"""Standard normal latents ``z`` :math:`(B, n, K)`."""
         return (("z", "normal", self.K),)
-
-    def noise(self, batch: int, n: int, generator: torch.Generator | None = None) -> tuple[Tensor]:
-        r"""Standard normal latents :math:`(B, n, K)`."""
-        like = self.residual_mean
-        z = torch.randn(
-            (batch, n, self.K), generator=generator, device=like.device, dtype=like.dtype
-        )
-        return (z,)
 
     def sample_from_noise(self, x: Tensor, z: Tensor) -> Tensor:
         r"""Raw residuals :math:`(B, n, K)` from conditions :math:`(B, *C)` and latents

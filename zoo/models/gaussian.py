@@ -63,14 +63,8 @@ class Gaussian(DensityModel):
 
     @property
     def noise_layout(self) -> tuple[tuple[str, str, int], ...]:
-        return (("z", "normal", self.K),)
-
-    def noise(self, batch: int, n: int, generator: torch.Generator | None = None) -> tuple[Tensor]:
         r"""Standard normal ``z`` :math:`(B, n, K)`."""
-        std = self.residual_std
-        return (
-            torch.randn(batch, n, self.K, generator=generator, dtype=std.dtype, device=std.device),
-        )
+        return (("z", "normal", self.K),)
 
     def sample_from_noise(self, x: Tensor, z: Tensor) -> Tensor:
         mean, lower_raw, log_d = (p.unsqueeze(1) for p in self.gaussian(x))

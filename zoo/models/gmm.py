@@ -71,19 +71,10 @@ class LDLMixture(BackgroundMixture):
 
     @property
     def noise_layout(self) -> tuple[tuple[str, str, int], ...]:
-        return (("u", "uniform", 0), ("z", "normal", self.K), ("v", "uniform", self.K))
-
-    def noise(
-        self, batch: int, n: int, generator: torch.Generator | None = None
-    ) -> tuple[Tensor, Tensor, Tensor]:
         r"""Uniform ``u`` :math:`(B, n)` choosing the component, standard normal ``z``
         :math:`(B, n, K)` for a Gaussian draw and uniform ``v`` :math:`(B, n, K)` for a
         background draw."""
-        like = {"dtype": self.residual_std.dtype, "device": self.residual_std.device}
-        u = torch.rand(batch, n, generator=generator, **like)
-        z = torch.randn(batch, n, self.K, generator=generator, **like)
-        v = torch.rand(batch, n, self.K, generator=generator, **like)
-        return u, z, v
+        return (("u", "uniform", 0), ("z", "normal", self.K), ("v", "uniform", self.K))
 
     def sample_from_noise(self, x: Tensor, u: Tensor, z: Tensor, v: Tensor) -> Tensor:
         log_weight, mean, lower_raw, log_d = self.mixture(x)
