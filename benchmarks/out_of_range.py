@@ -27,22 +27,16 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 from rich.console import Console  # noqa: E402
 from rich.table import Table  # noqa: E402
-from scipy.stats import mannwhitneyu  # noqa: E402
 
 from zoo.condition_range import MARGIN  # noqa: E402
 from zoo.data import Dataset  # noqa: E402
 from zoo.estimators import Flight, load_flight_recipe  # noqa: E402
 from zoo.machine import describe_machine  # noqa: E402
+from zoo.metrics import auroc  # noqa: E402
 from zoo.runtime import DensityModel  # noqa: E402
 
 TARGETS = {"vector_auroc": 0.95}
 FLIGHT_FRAMES = 40
-
-
-def auroc(inside: np.ndarray, outside: np.ndarray) -> float:
-    """P(an outside score > an inside one), ties counting half: the Mann-Whitney U over n m."""
-    u = mannwhitneyu(outside, inside, alternative="greater").statistic
-    return float(u / (len(inside) * len(outside)))
 
 
 def moved(model: DensityModel, x: np.ndarray, rng: np.random.Generator) -> dict:

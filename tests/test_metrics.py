@@ -9,8 +9,10 @@ import pytest
 
 from zoo.metrics import (
     Grid,
+    auroc,
     calibration,
     conditional_hellinger,
+    epistemic_summary,
     evaluate,
     grid_log_prob,
     hellinger,
@@ -421,3 +423,35 @@ def test_nll_by_label_splits_the_rows_of_each_value():
     np.testing.assert_allclose(overall, -log_prob.mean())
     with pytest.raises(ValueError, match=r"label 'kind' must have shape \(300,\)"):
         nll_by_label(log_prob, {"kind": kind[:10]}, {"kind": ["a", "b"]})
+
+
+def test_epistemic_summary_splits_the_rows_of_each_value():
+    rng = np.random.default_rng(1)
+    scores = rng.exponential(size=400)
+    terrain = rng.integers(0, 3, 400)
+    summary = epistemic_summary(scores, {"terrain": terrain}, {"terrain": ["a", "b", "c", "d"]})
+    assert summary["rows"] == 400 and list(summary["by_label"]["terrain"]) == ["a", "b", "c"]
+    np.testing.assert_allclose(summary["mean"], scores.mean())
+    np.testing.assert_allclose(summary["se"], scores.std(ddof=1) / 20)
+    np.testing.assert_allclose(summary["quantiles"]["q90"], np.quantile(scores, 0.9))
+    for value, name in enumerate("abc"):
+        np.testing.assert_allclose(
+            summary["by_label"]["terrain"][name]["mean"], scores[terrain == value].mean()
+        )
+    assert epistemic_summary(scores[:1])["se"] is None
+    for bad in (-scores, np.full(3, np.nan), scores.reshape(20, 20)):
+        with pytest.raises(ValueError, match="finite, non-negative"):
+            epistemic_summary(bad)
+    with pytest.raises(ValueError, match=r"label 'terrain' must have shape \(400,\)"):
+        epistemic_summary(scores, {"terrain": terrain[:5]}, {"terrain": ["a"]})
+
+
+def test_auroc_is_the_chance_that_a_positive_row_outscores_a_negative_one():
+    rng = np.random.default_rng(2)
+    negative, positive = rng.normal(size=500), rng.normal(1.0, size=300)
+    pairs = (positive[:, None] > negative).mean() + 0.5 * (positive[:, None] == negative).mean()
+    np.testing.assert_allclose(auroc(negative, positive), pairs)
+    assert auroc(np.zeros(3), np.ones(2)) == 1.0 and auroc(np.ones(3), np.zeros(2)) == 0.0
+    assert auroc(np.ones(4), np.ones(5)) == 0.5
+    with pytest.raises(ValueError, match="rows on both sides"):
+        auroc(np.ones(3), np.ones(0))

@@ -16,7 +16,7 @@ from zoo.cli import run
 from zoo.data import Dataset
 from zoo.ensemble import fit_weights, make_ensemble
 from zoo.errors import InputError
-from zoo.evaluate import evaluate_run
+from zoo.evaluate import EPISTEMIC, epistemic_scores, evaluate_run, metrics_table
 from zoo.export import export_run
 from zoo.models.ensemble import GaussianEnsemble
 from zoo.runtime import DensityModel
@@ -129,6 +129,25 @@ def test_the_export_runs_in_the_runtime_with_the_epistemic_score(built, ensemble
         assert (model.disagreement(x, eps) >= 0).all()
 
 
+def test_eval_scores_the_epistemic_uncertainty_of_every_row(built, ensembles):
+    result, exported = ensembles["any"]
+    metrics = evaluate_run(result.folder, plots=False, epistemic_samples=64)
+    scores = np.load(result.folder / EPISTEMIC)
+    test = Dataset.open(built[0][CASES["gmm"][0]]).split("test").load()
+    assert scores.shape == (len(test["residual"]),) and (scores >= 0).all()
+    np.testing.assert_allclose(metrics["epistemic"]["mean"], scores.mean())
+    assert metrics["epistemic"]["samples"] == 64 and metrics["epistemic"]["mean"] > 1e-3
+    again = epistemic_scores(load_model(result.folder), test["condition"], samples=64)
+    np.testing.assert_array_equal(again, scores)
+    # The runtime's estimate, from other draws, of the same mutual information.
+    runtime = DensityModel.load(exported.folder).epistemic(test["condition"], 256, seed=3)
+    np.testing.assert_allclose(runtime.mean(), scores.mean(), rtol=0.1)
+    rows = metrics_table(metrics).columns[0]._cells
+    assert "epistemic score (nats)" in rows
+    with pytest.raises(InputError, match="no epistemic score: not an ensemble"):
+        epistemic_scores(load_model(_run(built, "gmm")), test["condition"])
+
+
 def test_identical_members_have_no_epistemic_uncertainty(built, tmp_path):
     runs = [_run(built, "gmm")] * 2
     result = make_ensemble(runs, tmp_path / "run")
@@ -138,6 +157,7 @@ def test_identical_members_have_no_epistemic_uncertainty(built, tmp_path):
     np.testing.assert_allclose(model.disagreement(x, eps), 0.0, atol=1e-6)
     metrics = evaluate_run(result.folder, plots=False)
     assert np.isfinite(metrics["nll"]["nll"])
+    assert abs(metrics["epistemic"]["mean"]) < 1e-6
     (card,) = write_model_card(result.folder, out=tmp_path / "card.md")
     text = card.read_text()
     assert "`ensemble` of 2 members, equal weights" in text and "weight 0.500" in text

@@ -11,8 +11,10 @@ from zoo.cli import run
 from zoo.data import build_dataset
 from zoo.errors import InputError
 from zoo.reproduce import PAPER, TABLES, reproduce, select_cells
-from zoo.reproduce.cell import LOG_PROB, RECORD
+from zoo.reproduce.cell import LOG_PROB, RECORD, _train
+from zoo.reproduce.cells import ensemble_of
 from zoo.reproduce.run import QUICK_SPLITS, column_recipe
+from zoo.reproduce.run import _task as cell_task
 
 ROWS = ["fixed-gaussian", "gmm"]
 
@@ -130,3 +132,55 @@ def test_a_root_holding_another_recipe_under_the_same_name_is_refused(tmp_path):
         tmp_path / "datasets" / other.name / other.version / "manifest.json"
     ).read_bytes() == manifest
     assert not (tmp_path / "param-k1").exists()
+
+
+def test_the_tables_ensembles_are_five_seeds_of_their_gmm_rows():
+    for table, column in (("table1", "scalar-k2"), ("table2", "trn-synthetic")):
+        cells = {cell.name: cell for cell in select_cells(TABLES[table], [column], None)}
+        gmm, ensemble = cells["gmm"], cells["gmm-ensemble"]
+        assert (ensemble.family, ensemble.member_family, ensemble.seeds) == ("ensemble", "gmm", 5)
+        assert (ensemble.training, ensemble.hyperparameters) == (gmm.training, gmm.hyperparameters)
+
+
+def test_an_ensemble_cell_trains_its_seeds_then_combines_them(tmp_path, monkeypatch):
+    # Two seeds of param-k1's gmm: the path of the tables' five-seed cells, at less cost.
+    table = TABLES["table1"]
+    (gmm,) = select_cells(table, ["param-k1"], ["gmm"])
+    cells = (*table.cells, ensemble_of(gmm, seeds=2))
+    monkeypatch.setitem(TABLES, "table1", dataclasses.replace(table, cells=cells))
+    result = reproduce("table1", root=tmp_path, columns=["param-k1"], rows=["ensemble"],
+                       quick=True)  # fmt: skip
+    folder = tmp_path / "param-k1" / "gmm-ensemble"
+    members = [folder / "members" / f"seed{seed}" for seed in range(2)]
+    configs = [json.loads((member / "config.json").read_text()) for member in members]
+    assert [config["seed"] for config in configs] == [0, 1]
+    assert {config["hyperparameters"]["components"] for config in configs} == {8}
+    ensemble = json.loads((folder / "config.json").read_text())
+    assert ensemble["family"] == "ensemble" and ensemble["model_id"] == "gmm-ensemble.param-k1"
+    runs = [member["run"] for member in ensemble["training"]["members"]]
+    assert runs == [str(member.resolve()) for member in members]
+    (row,) = result.table["columns"]["param-k1"]["rows"]
+    assert row["family"] == "ensemble" and row["gap"] is not None
+    record = json.loads((folder / RECORD).read_text())
+    assert record["metrics"]["epistemic"]["rows"] == QUICK_SPLITS["test"]
+    assert record["train_seconds"] == pytest.approx(
+        sum(
+            json.loads((m / "train_log.jsonl").read_text().splitlines()[-1])["seconds"]
+            for m in members
+        )  # fmt: skip
+    )
+    assert (tmp_path / "cards" / "gmm-ensemble.param-k1.md").exists()
+    assert (folder / "export" / "epistemic.onnx").exists()
+
+    # Trained again, the cell keeps its members and its ensemble.
+    weights = [(m / "model.safetensors").stat().st_mtime_ns for m in [folder, *members]]
+    recipe = column_recipe("param-k1", quick=True)
+    dataset = (tmp_path / "datasets" / recipe.name / recipe.version, recipe.hash)
+    task = cell_task(cells[-1], dataset, tmp_path, tmp_path / "cards", table, quick=True)
+    _train(task)
+    assert [(m / "model.safetensors").stat().st_mtime_ns for m in [folder, *members]] == weights
+    other = json.loads((folder / "config.json").read_text())
+    other["training"]["members"].pop()
+    (folder / "config.json").write_text(json.dumps(other))
+    with pytest.raises(InputError, match="holds another ensemble than cell"):
+        _train(task)

@@ -1,7 +1,9 @@
 r"""``zoo eval``: a trained run scored on a dataset split, against the true density if known."""
 
 __all__ = [
+    "EPISTEMIC",
     "TRUTH_KEYS",
+    "epistemic_scores",
     "evaluate_run",
     "metrics_table",
     "numpy_grid_log_prob",
@@ -20,7 +22,7 @@ from zoo.checkpoint import load_config, load_model
 from zoo.data import Dataset
 from zoo.errors import InputError
 from zoo.files import write_json
-from zoo.metrics import evaluate
+from zoo.metrics import epistemic_summary, evaluate
 from zoo.metrics.sampled import DEFAULT_SAMPLES
 from zoo.models import DensityModel
 
@@ -29,6 +31,9 @@ if TYPE_CHECKING:
 
 TRUTH_KEYS = ("weight", "loc", "scale", "skew", "kurtosis", "rotation", "log_prob")
 METRICS = "metrics.json"
+EPISTEMIC = "epistemic.npy"
+r"""An ensemble's epistemic score of every row of the split ``zoo eval`` scored, in its order."""
+EPISTEMIC_SAMPLES = 64
 # Rows per forward pass: the discretized family holds every bin's activations for each row.
 ROWS_PER_PASS = 4096
 
@@ -79,6 +84,29 @@ def numpy_sample(
     return sample
 
 
+@torch.no_grad()
+def epistemic_scores(
+    model: DensityModel, condition: np.ndarray, samples: int = EPISTEMIC_SAMPLES, seed: int = 0
+) -> np.ndarray:
+    r"""An ensemble's epistemic score (:meth:`zoo.models.Ensemble.epistemic`, the mutual
+    information between member and residual) of every condition :math:`(N,)`, from
+    ``samples`` residuals each drawn from the ensemble with a seeded generator.
+
+    Raises:
+        InputError: The model is not an ensemble.
+    """
+    if not hasattr(model, "epistemic"):
+        raise InputError(f"the {model.family} family has no epistemic score: not an ensemble")
+    generator = torch.Generator().manual_seed(seed)
+    # Every member scores every sample of every row: fewer rows per pass than log_prob's.
+    rows = max(1, ROWS_PER_PASS // samples)
+    parts = []
+    for start in range(0, len(condition), rows):
+        x = _tensor(condition[start : start + rows])
+        parts.append(model.epistemic(x, model.sample(x, samples, generator)))
+    return torch.cat(parts).double().numpy()
+
+
 def evaluate_run(
     run: Path,
     data: str | Path | None = None,
@@ -89,8 +117,12 @@ def evaluate_run(
     calibration_bins: int | None = None,
     calibration_rows: int | None = None,
     samples: int = DEFAULT_SAMPLES,
+    epistemic_samples: int = EPISTEMIC_SAMPLES,
 ) -> dict[str, Any]:
     r"""Scores a run folder on a split and writes ``metrics.json`` (and PNGs) into it.
+
+    An ensemble's metrics also hold its epistemic score (:func:`epistemic_scores`) over the
+    rows and per value of each label; every row's score goes to ``epistemic.npy``.
 
     Arguments:
         run: A folder written by ``zoo train``.
@@ -102,6 +134,7 @@ def evaluate_run(
         calibration_bins: The bins per dimension of the calibration and the marginal distance.
         calibration_rows: The rows they score.
         samples: The model's draws per row behind their bin probabilities.
+        epistemic_samples: An ensemble's draws per row behind its epistemic score.
 
     Raises:
         InputError: The run or dataset cannot be read, or they disagree in shape.
@@ -140,6 +173,14 @@ def evaluate_run(
         "split": split,
         **metrics,
     }
+    if hasattr(model, "epistemic"):
+        scores = epistemic_scores(model, arrays["condition"], epistemic_samples)
+        np.save(run / EPISTEMIC, scores)
+        labels = {label: arrays[label] for label in names}
+        metrics["epistemic"] = {
+            "samples": epistemic_samples,
+            **epistemic_summary(scores, labels, names),
+        }
     write_json(run / METRICS, metrics)
     if json_path is not None:
         write_json(Path(json_path), metrics)
@@ -185,5 +226,10 @@ def metrics_table(metrics: dict[str, Any]) -> "Table":
         row("marginal Hellinger", metrics["marginal_hellinger"]["value"])
     if metrics.get("calibration"):
         row("calibration error (ECE)", metrics["calibration"]["ece"])
+    if metrics.get("epistemic"):
+        row("epistemic score (nats)", metrics["epistemic"]["mean"], metrics["epistemic"]["se"])
+        for label, values in metrics["epistemic"].get("by_label", {}).items():
+            for name, summary in values.items():
+                row(f"  {label} {name}", summary["mean"], summary["se"])
     table.add_row("rows", f"{nll['rows']:,}")
     return table

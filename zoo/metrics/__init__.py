@@ -5,9 +5,11 @@ __all__ = [
     "GridLogProbFn",
     "LogProbFn",
     "SampleFn",
+    "auroc",
     "calibration",
     "conditional_hellinger",
     "default_bins",
+    "epistemic_summary",
     "evaluate",
     "grid_log_prob",
     "grid_true_log_prob",
@@ -19,6 +21,7 @@ __all__ = [
 
 from zoo.metrics.calibration import calibration
 from zoo.metrics.conditional import conditional_hellinger
+from zoo.metrics.epistemic import auroc, epistemic_summary
 from zoo.metrics.evaluate import evaluate
 from zoo.metrics.grid import (
     Grid,

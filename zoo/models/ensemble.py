@@ -106,7 +106,8 @@ class Ensemble(DensityModel):
         terms = torch.exp(log_r) * (log_r - self.log_weight)
         # A member of zero density contributes 0 (0 log 0), and so does a residual of none.
         terms = torch.where(torch.isfinite(log_r), terms, torch.zeros_like(terms))
-        return terms.sum(-1).mean(-1)
+        # Each residual's sum is a KL divergence, >= 0 but for rounding.
+        return terms.sum(-1).clamp(min=0).mean(-1)
 
     def grid_log_prob(self, x: Tensor, eps: Tensor) -> Tensor:
         terms = torch.stack([member.grid_log_prob(x, eps) for member in self.members], -1)

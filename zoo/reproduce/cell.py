@@ -109,42 +109,76 @@ def run_cell(task: CellTask) -> dict[str, Any]:
 
 
 def _train(task: CellTask) -> dict[str, Any]:
-    r"""Trains the cell's run, resumes it, or keeps it where it is finished."""
-    from zoo.train import TrainConfig, train
+    r"""Trains the cell's run (an ensemble's members, then the ensemble of them), resumes it,
+    or keeps it where it is finished."""
+    from zoo.train import TrainConfig
 
-    config = TrainConfig(**task.training)
-    folder = task.folder
+    cell = task.cell
+    if not cell.seeds:
+        _train_run(task, task.folder, cell.family, TrainConfig(**task.training), cell.model_id)
+        return _trained([task.folder])
+    members = [task.folder / "members" / f"seed{seed}" for seed in range(cell.seeds)]
+    for seed, member in enumerate(members):
+        config = TrainConfig(**{**task.training, "seed": seed})
+        _train_run(
+            task, member, cell.member_family, config, f"{cell.name}.seed{seed}.{cell.column}"
+        )
+    _combine(task, members)
+    return _trained(members)
+
+
+def _train_run(task: CellTask, folder: Path, family: str, config: Any, model_id: str) -> None:
+    r"""Trains one run of the cell into ``folder``, resuming it or keeping it if finished."""
+    from zoo.train import train
+
     resume = False
     if (folder / CONFIG).exists():
-        if not _same_run(folder, task, config):
+        if not _same_run(folder, task, family, config, model_id):
             raise InputError(
                 f"{folder} holds a run of other settings, data or code version than cell "
                 f"{task.cell.model_id}; move it away to train the cell again"
             )
         if training_finished(folder):
-            return _trained(folder)
+            return
         resume = True
     train(
         task.dataset,
-        task.cell.family,
+        family,
         out=folder,
         config=config,
         hyperparameters=task.cell.hyperparameters,
         resume=resume,
         progress=False,
-        model_id=task.cell.model_id,
+        model_id=model_id,
     )
-    return _trained(folder)
 
 
-def _same_run(folder: Path, task: CellTask, config: Any) -> bool:
+def _combine(task: CellTask, members: list[Path]) -> None:
+    r"""The equal-weight ensemble of the members in the cell's folder, kept if it is there."""
+    from zoo.ensemble import make_ensemble
+
+    if (task.folder / CONFIG).exists():
+        run = json.loads((task.folder / CONFIG).read_text())
+        runs = [member["run"] for member in run["training"].get("members", ())]
+        if runs != [str(member.resolve()) for member in members] or run["code_version"] != (
+            zoo.__version__
+        ):
+            raise InputError(
+                f"{task.folder} holds another ensemble than cell {task.cell.model_id}; move "
+                "it away to make the cell again"
+            )
+        return
+    make_ensemble(members, task.folder, model_id=task.cell.model_id)
+
+
+def _same_run(folder: Path, task: CellTask, family: str, config: Any, model_id: str) -> bool:
     r"""Whether a run folder was trained as the cell: family, settings, data and code version."""
     run = json.loads((folder / CONFIG).read_text())
     training = {k: v for k, v in run["training"].items() if k != "rows_outside_bounds_dropped"}
     hyperparameters = run["hyperparameters"]
     return (
-        run["family"] == task.cell.family
-        and run["model_id"] == task.cell.model_id
+        run["family"] == family
+        and run["model_id"] == model_id
         and run["dataset"]["recipe_hash"] == task.recipe_hash
         and run["code_version"] == zoo.__version__
         and training == dataclasses.asdict(config)
@@ -152,11 +186,14 @@ def _same_run(folder: Path, task: CellTask, config: Any) -> bool:
     )
 
 
-def _trained(folder: Path) -> dict[str, Any]:
-    r"""The epochs and training seconds the run's log recorded."""
-    lines = (folder / "train_log.jsonl").read_text().splitlines()
-    last = json.loads(lines[-1])
-    return {"epochs": last["epoch"], "train_seconds": last["seconds"]}
+def _trained(folders: list[Path]) -> dict[str, Any]:
+    r"""The epochs (the most of any run) and training seconds (all runs') their logs
+    recorded."""
+    last = [json.loads((f / "train_log.jsonl").read_text().splitlines()[-1]) for f in folders]
+    return {
+        "epochs": max(line["epoch"] for line in last),
+        "train_seconds": sum(line["seconds"] for line in last),
+    }
 
 
 def _evaluate(task: CellTask, steps: dict[str, float]) -> dict[str, Any]:
@@ -191,7 +228,7 @@ def _evaluate(task: CellTask, steps: dict[str, float]) -> dict[str, Any]:
 
 def _summary(metrics: dict[str, Any]) -> dict[str, Any]:
     r"""The metrics a table shows; the full ones stay in the run's ``metrics.json``."""
-    keys = ("nll", "hellinger", "marginal_hellinger", "factors")
+    keys = ("nll", "hellinger", "marginal_hellinger", "factors", "epistemic")
     summary = {key: metrics.get(key) for key in keys}
     calibration = metrics.get("calibration")
     if calibration is not None:

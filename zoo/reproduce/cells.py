@@ -6,6 +6,7 @@ __all__ = [
     "TABLES",
     "Cell",
     "Table",
+    "ensemble_of",
 ]
 
 from dataclasses import dataclass, field
@@ -25,6 +26,9 @@ class Cell:
         hyperparameters: The family's constructor options.
         paper_row: The paper's row this cell stands beside, if any.
         note: What the row is, for the table.
+        member_family: An ensemble's (``family = "ensemble"``): the family of its members,
+            each trained with ``training`` and ``hyperparameters``.
+        seeds: An ensemble's members, of seeds 0 to ``seeds - 1``.
     """
 
     column: str
@@ -34,6 +38,8 @@ class Cell:
     hyperparameters: dict[str, Any] = field(default_factory=dict)
     paper_row: str | None = None
     note: str = ""
+    member_family: str | None = None
+    seeds: int = 0
 
     @property
     def model_id(self) -> str:
@@ -42,11 +48,34 @@ class Cell:
 
     def settings(self) -> dict[str, Any]:
         r"""What makes a finished cell the same cell: its family and settings."""
-        return {
+        settings = {
             "family": self.family,
             "training": self.training,
             "hyperparameters": self.hyperparameters,
         }
+        if self.seeds:
+            settings |= {"member_family": self.member_family, "seeds": self.seeds}
+        return settings
+
+    @property
+    def trainings(self) -> int:
+        r"""The trainings the cell runs: one, or an ensemble's members."""
+        return max(self.seeds, 1)
+
+
+def ensemble_of(cell: Cell, seeds: int = 5) -> Cell:
+    r"""The equal-weight ensemble of ``seeds`` runs of a cell's family and settings, which
+    differ only in their seed: a deep ensemble (Lakshminarayanan et al., 2017)."""
+    return Cell(
+        cell.column,
+        f"{cell.name}-ensemble",
+        "ensemble",
+        cell.training,
+        cell.hyperparameters,
+        note=f"{seeds} seeds of the {cell.name} row, equal weights",
+        member_family=cell.family,
+        seeds=seeds,
+    )
 
 
 @dataclass(frozen=True)
@@ -160,17 +189,19 @@ _SCALAR_K1 = (
         note="not in the paper: 6 MV-SGEDs, twice the truth's modes",
     ),
 )
+_SCALAR_K2_GMM = Cell(
+    "scalar-k2",
+    "gmm",
+    "gmm",
+    {"max_epochs": 300, "patience": 300, "learning_rate": 3e-3},
+    {"components": 16},
+    paper_row="gmm",
+)
 _SCALAR_K2 = (
     Cell("scalar-k2", "fixed-gaussian", "fixed-gaussian"),
     Cell("scalar-k2", "gaussian", "gaussian", {"max_epochs": 200}, paper_row="gaussian"),
-    Cell(
-        "scalar-k2",
-        "gmm",
-        "gmm",
-        {"max_epochs": 300, "patience": 300, "learning_rate": 3e-3},
-        {"components": 16},
-        paper_row="gmm",
-    ),
+    _SCALAR_K2_GMM,
+    ensemble_of(_SCALAR_K2_GMM),
     Cell(
         "scalar-k2",
         "discretized",
@@ -289,6 +320,14 @@ _IMAGE_K2 = (
 # is the fixed Gaussian's NLL (benchmarks/binned_reference.py); 63 bins (0.65 px) let an inlier,
 # whose median error is 0.11 px, score below it. The count is odd so that zero error is a bin's
 # centre: with 64 bins it is a corner, and an inlier's peak is split between four bins.
+_TRN_GMM = Cell(
+    "trn-synthetic",
+    "gmm",
+    "gmm",
+    {"max_epochs": 40},
+    {"width": 128, "depth": 3, "components": 8, "background": True},
+    note="8 components and a background",
+)
 _TRN = (
     Cell(
         "trn-synthetic",
@@ -314,14 +353,8 @@ _TRN = (
         paper_row="gmm",
         note="the paper's choice: 3 components and a background",
     ),
-    Cell(
-        "trn-synthetic",
-        "gmm",
-        "gmm",
-        {"max_epochs": 40},
-        {"width": 128, "depth": 3, "components": 8, "background": True},
-        note="8 components and a background",
-    ),
+    _TRN_GMM,
+    ensemble_of(_TRN_GMM),
     Cell(
         "trn-synthetic",
         "discretized",

@@ -150,7 +150,7 @@ def reproduce(
     ]
     todo = [task for task in tasks if task.cell in selected]
     # The longest trainings first, so that the workers finish together.
-    todo.sort(key=lambda task: -task.training.get("max_epochs", 0))
+    todo.sort(key=lambda task: -task.training.get("max_epochs", 0) * task.cell.trainings)
     _run(todo, workers)
 
     records: dict[str, list[dict[str, Any]]] = {}
