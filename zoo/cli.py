@@ -1,6 +1,7 @@
 r"""The ``zoo`` command line: thin glue over the library, one line on stderr for every error.
 
-Exit codes: 0 success, 2 bad input (a recipe, a file, a path, an option), 1 a failure of the work.
+Exit codes: 0 success, 2 bad input (a recipe, a file, a path, an option), 1 a failure of the work,
+130 and 143 stopped by SIGINT and SIGTERM.
 """
 
 __all__ = ["app", "main", "run"]
@@ -13,6 +14,7 @@ import typer
 from rich.console import Console
 
 from zoo.errors import InputError
+from zoo.interrupt import Interrupted, stop_on_signals
 
 app = typer.Typer(
     add_completion=False,
@@ -387,11 +389,16 @@ def quickstart(
 
 
 def run(argv: list[str]) -> int:
-    r"""Runs the command line on ``argv`` and returns the exit code; errors are one line."""
+    r"""Runs the command line on ``argv`` and returns the exit code; errors are one line, and
+    SIGINT or SIGTERM ends a command with one line and exit code 130 or 143."""
     try:
-        app(argv, prog_name="zoo")
+        with stop_on_signals():
+            app(argv, prog_name="zoo")
     except SystemExit as stop:  # how the parser reports success, --help and usage errors
         return stop.code if isinstance(stop.code, int) else int(stop.code is not None)
+    except Interrupted as stop:
+        print(f"stopped by {stop.signal_name}: {stop}", file=sys.stderr)
+        return stop.exit_code
     except InputError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2

@@ -24,6 +24,7 @@ from zoo.checkpoint import (
     save_model,
     training_finished,
 )
+from zoo.claim import claim
 from zoo.data import Dataset
 from zoo.errors import InputError
 from zoo.models.ensemble import Ensemble
@@ -129,6 +130,13 @@ def make_ensemble(
     if weights not in WEIGHTS:
         raise InputError(f"weights must be one of {', '.join(WEIGHTS)}, got {weights!r}")
     configs = _check_members(runs)
+    with claim(out, "zoo ensemble"):
+        return _combine(runs, configs, out, weights, model_id)
+
+
+def _combine(
+    runs: list[Path], configs: list[dict], out: Path, weights: str, model_id: str | None
+) -> EnsembleResult:
     if (out / CONFIG).exists():
         raise InputError(f"{out} already holds a run; choose another --out")
     members = [load_model(run) for run in runs]
@@ -168,10 +176,6 @@ def make_ensemble(
         "seed": None,
         "code_version": zoo.__version__,
     }
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as error:
-        raise InputError(f"cannot write run folder {out}: {error.strerror}") from None
     save_model(out, ensemble, config)
     with open(out / LOG, "w") as log:
         log.write(json.dumps({"epoch": 0, "val_nll": val_nll, "seconds": 0.0}) + "\n")

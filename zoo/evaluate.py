@@ -19,6 +19,7 @@ import numpy as np
 import torch
 
 from zoo.checkpoint import load_config, load_model
+from zoo.claim import claim
 from zoo.data import Dataset
 from zoo.errors import InputError
 from zoo.files import write_json
@@ -141,6 +142,26 @@ def evaluate_run(
     """
     run = Path(run)
     config = load_config(run)
+    with claim(run, "zoo eval"):
+        return _evaluate(
+            run, config, data, split, json_path, plots, root, calibration_bins,
+            calibration_rows, samples, epistemic_samples,
+        )  # fmt: skip
+
+
+def _evaluate(
+    run: Path,
+    config: dict[str, Any],
+    data: str | Path | None,
+    split: str,
+    json_path: Path | None,
+    plots: bool,
+    root: Path,
+    calibration_bins: int | None,
+    calibration_rows: int | None,
+    samples: int,
+    epistemic_samples: int,
+) -> dict[str, Any]:
     model = load_model(run)
     dataset = Dataset.open(data if data is not None else config["dataset"]["folder"], root=root)
     if dataset.K != model.K or dataset.condition_shape != model.spec.condition_shape:

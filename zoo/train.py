@@ -14,6 +14,7 @@ import json
 import math
 import os
 import time
+from contextlib import ExitStack
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -28,14 +29,17 @@ import zoo
 from zoo.checkpoint import (
     CHECKPOINT_FORMAT,
     CONFIG,
+    LAST_STATE,
     load_config,
     load_state,
     save_model,
     save_state,
 )
+from zoo.claim import claim
 from zoo.data import Dataset
 from zoo.errors import InputError
 from zoo.files import sha256_file
+from zoo.interrupt import Interrupted, deferred_signals
 from zoo.models import DataSpec, DensityModel, family_class
 
 LOG = "train_log.jsonl"
@@ -212,6 +216,30 @@ def train(
     run_config = _run_config(data, family, model, config, model_id)
     run_config["training"]["rows_outside_bounds_dropped"] = dropped
 
+    # One run per folder: a second command on it is refused until this one ends. Only rank 0
+    # writes the folder, so only it claims it.
+    with ExitStack() as claimed:
+        if rank == 0:
+            claimed.enter_context(claim(folder, "zoo train"))
+        return _fit(
+            folder, model, (condition, residual), (val_condition, val_residual), config,
+            run_config, resume, rank, world, progress,
+        )  # fmt: skip
+
+
+def _fit(
+    folder: Path,
+    model: DensityModel,
+    train_split: tuple[Tensor, Tensor],
+    val_split: tuple[Tensor, Tensor],
+    config: TrainConfig,
+    run_config: dict[str, Any],
+    resume: bool,
+    rank: int,
+    world: int,
+    progress: bool,
+) -> TrainResult:
+    r"""Trains in a claimed run folder: new, or resumed from its last state."""
     if resume:
         previous = load_config(folder)
         if {k: v for k, v in previous.items() if k != "code_version"} != {
@@ -228,8 +256,8 @@ def train(
 
     start = time.perf_counter()
     if not model.trainable:
-        model.fit(residual.numpy())
-        val_nll = mean_nll(model, val_condition, val_residual)
+        model.fit(train_split[1].numpy())
+        val_nll = mean_nll(model, *val_split)
         if rank == 0:
             save_model(folder, model, run_config)
             _append_log(folder, {"epoch": 0, "val_nll": val_nll, "seconds": 0.0})
@@ -245,8 +273,48 @@ def train(
         (folder / LOG).unlink(missing_ok=True)
     network = torch.nn.parallel.DistributedDataParallel(model) if world > 1 else model
 
+    try:
+        _epochs(
+            folder, network, model, optimizer, state, train_split, val_split, config,
+            run_config, rank, world, progress,
+        )  # fmt: skip
+    except Interrupted as stop:
+        raise Interrupted(stop.signum, _stopped(folder)) from None
+    return TrainResult(
+        folder,
+        state["epoch"],
+        state["best_val_nll"],
+        state["seconds"],
+        state["stale_epochs"] >= config.patience,
+    )
+
+
+def _stopped(folder: Path) -> str:
+    r"""What a stopped training leaves, and how to continue it."""
+    if not (folder / LAST_STATE).exists():
+        return f"stopped in the first epoch, before {folder} held a checkpoint; start it again"
+    epoch = json.loads((folder / LAST_STATE).read_text())["epoch"]
+    return f"{folder} keeps its checkpoint of epoch {epoch}; the command with --resume continues"
+
+
+def _epochs(
+    folder: Path,
+    network: torch.nn.Module,
+    model: DensityModel,
+    optimizer: torch.optim.Optimizer,
+    state: dict[str, Any],
+    train_split: tuple[Tensor, Tensor],
+    val_split: tuple[Tensor, Tensor],
+    config: TrainConfig,
+    run_config: dict[str, Any],
+    rank: int,
+    world: int,
+    progress: bool,
+) -> None:
+    r"""Epochs until the last or early stopping, each saved (on rank 0) as one unit that a
+    signal does not split: the best weights, the resumable state and the log line."""
     bar = Progress(
-        TextColumn(f"[bold]{model_id}"),
+        TextColumn(f"[bold]{run_config['model_id']}"),
         BarColumn(),
         TextColumn("epoch {task.completed:.0f}/{task.total:.0f}"),
         TextColumn("{task.fields[nll]}"),
@@ -257,10 +325,8 @@ def train(
         task = bar.add_task("train", total=config.max_epochs, completed=state["epoch"], nll="")
         while state["epoch"] < config.max_epochs and state["stale_epochs"] < config.patience:
             epoch_start = time.perf_counter()
-            train_nll = _epoch(
-                network, model, optimizer, condition, residual, config, state, world, rank
-            )
-            val_nll = mean_nll(model, val_condition, val_residual)
+            train_nll = _epoch(network, model, optimizer, *train_split, config, state, world, rank)
+            val_nll = mean_nll(model, *val_split)
             if not math.isfinite(val_nll):
                 raise TrainingDiverged(
                     f"validation NLL is {val_nll} after epoch {state['epoch'] + 1}; the last "
@@ -274,32 +340,26 @@ def train(
             elif 2 * state["epoch"] > config.max_epochs:
                 state["stale_epochs"] += 1
             if rank == 0:
-                if improved:
-                    save_model(folder, model, run_config)
-                save_state(folder, model, optimizer, state)
-                _append_log(
-                    folder,
-                    {
-                        "epoch": state["epoch"],
-                        "step": state["step"],
-                        "train_nll": train_nll,
-                        "val_nll": val_nll,
-                        "lr": optimizer.param_groups[0]["lr"],
-                        "seconds": state["seconds"],
-                    },
-                )
+                with deferred_signals():
+                    if improved:
+                        save_model(folder, model, run_config)
+                    save_state(folder, model, optimizer, state)
+                    _append_log(
+                        folder,
+                        {
+                            "epoch": state["epoch"],
+                            "step": state["step"],
+                            "train_nll": train_nll,
+                            "val_nll": val_nll,
+                            "lr": optimizer.param_groups[0]["lr"],
+                            "seconds": state["seconds"],
+                        },
+                    )
             bar.update(
                 task,
                 completed=state["epoch"],
                 nll=f"train {train_nll:.4f}  val {val_nll:.4f}  best {state['best_val_nll']:.4f}",
             )
-    return TrainResult(
-        folder,
-        state["epoch"],
-        state["best_val_nll"],
-        state["seconds"],
-        state["stale_epochs"] >= config.patience,
-    )
 
 
 def _epoch(

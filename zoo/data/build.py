@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+from zoo.claim import CLAIM, claim
 from zoo.data.card import write_dataset_card
 from zoo.data.manifest import MANIFEST, RECIPE_RECORD, make_manifest
 from zoo.data.recipe import SPLITS, Recipe
@@ -20,6 +21,7 @@ from zoo.data.shards import ShardInfo, read_shard_info, write_shard
 from zoo.data.sources import RowSource, open_source
 from zoo.errors import InputError
 from zoo.files import write_json
+from zoo.interrupt import Interrupted, init_worker, run_in_worker, stop_pool
 
 
 @dataclass(frozen=True)
@@ -82,7 +84,14 @@ def build_dataset(
 
     Shards already on disk are kept, so a re-run finishes an interrupted build. With
     ``shard = (i, n)`` only every n-th shard starting at i is built, as one task of an array job;
-    whichever task finds all shards present writes the manifest, last and atomically.
+    whichever task finds all shards present writes the manifest, last and atomically. Each
+    shard job claims the folder for itself (:func:`zoo.claim.claim`): the same job started
+    twice is refused, other shard jobs share the folder.
+
+    Stopped (:class:`zoo.interrupt.Interrupted`, or :class:`KeyboardInterrupt`), the build
+    hands out no more shards, stops its workers and removes their partial files; it raises
+    the stop again, an :class:`~zoo.interrupt.Interrupted` saying how many shards are done. A
+    re-run resumes.
 
     Arguments:
         recipe: The validated recipe.
@@ -106,10 +115,31 @@ def build_dataset(
     folder = root / recipe.name / recipe.version
     _claim_folder(folder, recipe, force)
 
+    with claim(folder, "zoo build-data", name=f"{CLAIM}-shard-{job_index}-of-{job_count}"):
+        return _build(recipe, source, folder, shard, workers, cards_dir, progress)
+
+
+def _build(
+    recipe: Recipe,
+    source: RowSource,
+    folder: Path,
+    shard: tuple[int, int],
+    workers: int,
+    cards_dir: Path | None,
+    progress: bool,
+) -> BuildResult:
     jobs = plan_jobs(recipe, source)
-    mine = jobs[job_index::job_count]
+    mine = jobs[shard[0] :: shard[1]]
     todo = [job for job in mine if not (folder / job.file).exists()]
-    infos = _write_shards(folder, recipe, source, todo, workers, progress)
+    try:
+        infos = _write_shards(folder, recipe, source, todo, workers, progress)
+    except Interrupted as stop:
+        done = sum((folder / job.file).exists() for job in jobs)
+        raise Interrupted(
+            stop.signum,
+            f"{folder}: {done} of {len(jobs)} shards complete, no partial shard kept; "
+            "the same command resumes the build",
+        ) from None
 
     complete = all((folder / job.file).exists() for job in jobs)
     if complete:
@@ -172,6 +202,7 @@ _worker_state: dict[str, object] = {}
 
 
 def _init_worker(folder: Path, recipe: Recipe, source: RowSource) -> None:
+    init_worker()
     _worker_state.update(folder=folder, recipe=recipe, source=source)
 
 
@@ -210,7 +241,7 @@ def _write_shards(
     infos = {}
     try:
         if workers == 1 or len(jobs) <= 1:
-            _init_worker(folder, recipe, source)
+            _worker_state.update(folder=folder, recipe=recipe, source=source)
             with bar:
                 task = bar.add_task("build", total=total)
                 for job in jobs:
@@ -220,19 +251,26 @@ def _write_shards(
         # The pool is forked before the progress bar starts its thread, and the workers
         # inherit the source rather than rebuild it.
         context = multiprocessing.get_context("fork" if sys.platform == "linux" else None)
-        with ProcessPoolExecutor(
+        pool = ProcessPoolExecutor(
             max_workers=min(workers, len(jobs)),
             mp_context=context,
             initializer=_init_worker,
             initargs=(folder, recipe, source),
-        ) as pool:
-            futures = {pool.submit(_run_job, job): job for job in jobs}
+        )
+        try:
+            futures = {pool.submit(run_in_worker, _run_job, job): job for job in jobs}
             with bar:
                 task = bar.add_task("build", total=total)
                 for future in as_completed(futures):
                     job = futures[future]
                     infos[job.file] = future.result()
                     bar.advance(task, job.stop - job.start)
+        except BaseException:
+            for pid in stop_pool(pool):
+                for partial in folder.glob(f"*.partial-{pid}"):
+                    partial.unlink(missing_ok=True)
+            raise
+        pool.shutdown()
         return infos
     except OSError as error:
         raise InputError(f"cannot write shards in {folder}: {error}") from None

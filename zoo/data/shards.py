@@ -99,8 +99,24 @@ def write_shard(
         stats.update(true_nll_sum=nll.sum(), true_nll_sum_squares=np.square(nll).sum())
     chunk_rows = int(np.clip(CHUNK_BYTES // max(rows.condition[:1].nbytes, 1), 1, len(residual)))
     partial = partial_path(path)
+    try:
+        _write(partial, rows, attrs, stats, chunk_rows)
+    except BaseException:
+        partial.unlink(missing_ok=True)
+        raise
+    os.replace(partial, path)
+    return read_shard_info(path)
+
+
+def _write(
+    partial: Path,
+    rows: ShardRows,
+    attrs: dict[str, object],
+    stats: dict[str, np.ndarray],
+    chunk_rows: int,
+) -> None:
     with h5py.File(partial, "w") as file:
-        file.attrs.update({**attrs, "rows": len(residual), "schema_version": SCHEMA_VERSION})
+        file.attrs.update({**attrs, "rows": len(rows.residual), "schema_version": SCHEMA_VERSION})
         file.attrs.update(stats)
         _dataset(file, "condition", rows.condition, chunk_rows)
         _dataset(file, "residual", rows.residual, chunk_rows)
@@ -113,8 +129,6 @@ def write_shard(
             for key, value in rows.labels.items():
                 _dataset(group, key, value.astype(np.int8), len(value))
                 group[key].attrs["names"] = list(rows.label_names[key])
-    os.replace(partial, path)
-    return read_shard_info(path)
 
 
 def read_shard_info(path: Path) -> ShardInfo:

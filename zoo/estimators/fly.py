@@ -33,10 +33,11 @@ from typing import Any
 import numpy as np
 
 import zoo
+from zoo.claim import claim
 from zoo.errors import InputError
 from zoo.estimators.fix import FixSearch, frame_fix
 from zoo.estimators.flight import Flight, Observation
-from zoo.estimators.flight_recipe import load_flight_recipe
+from zoo.estimators.flight_recipe import FlightRecipe, load_flight_recipe
 from zoo.estimators.likelihood import FrameLikelihood, LandmarkLikelihood
 from zoo.estimators.navigation import consistency, error_summary, lost_episodes, radial_errors
 from zoo.estimators.particle_filter import ParticleFilter
@@ -385,20 +386,28 @@ def fly(
             does not match the flight's surfaces, or an estimator that does not exist, is not
             installed or does not suit a model.
     """
-    from zoo.estimators.flight_plots import plot_flight
-
     settings = FilterSettings() if settings is None else settings
     flight_recipe = load_flight_recipe(Path(recipe))
     matcher = flight_recipe.camera.matcher
     loaded = _load_models(models, (matcher.condition_size,) * 2, estimators)
     search = FixSearch.for_matcher(matcher) if search is None else search
     out = Path("runs") / f"fly.{flight_recipe.name}" if out is None else Path(out)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as error:
-        raise InputError(f"cannot write {out}: {error.strerror}") from None
+    with claim(out, "zoo fly"):
+        return _fly(flight_recipe, loaded, settings, search, out, estimators, progress)
 
+
+def _fly(
+    flight_recipe: FlightRecipe,
+    loaded: dict[str, Any],
+    settings: FilterSettings,
+    search: FixSearch,
+    out: Path,
+    estimators: Sequence[str],
+    progress: bool,
+) -> dict[str, Any]:
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
+
+    from zoo.estimators.flight_plots import plot_flight
 
     flight = Flight.from_recipe(flight_recipe)
     runs = {}

@@ -21,6 +21,7 @@ import onnxruntime as ort
 import torch
 
 from zoo.checkpoint import MODEL, load_config, load_model
+from zoo.claim import CLAIM, claim
 from zoo.condition_range import ConditionRange
 from zoo.data import Dataset
 from zoo.errors import InputError
@@ -232,6 +233,18 @@ def export_run(run: Path, out: Path | None = None) -> ExportResult:
     entry["condition_range"] = condition_range(config, model.spec.is_image)
     # The float64 twin is the reference that parity judges both float32 evaluations by.
     references = {spec.name: spec for spec in graph_specs(copy.deepcopy(model).double())}
+    # The claim sits beside the folder, which is replaced whole and is a hub repository.
+    with claim(out.parent, "zoo export", name=f"{CLAIM}-{out.name}"):
+        return _export(model, config, out, entry, references)
+
+
+def _export(
+    model: DensityModel,
+    config: dict[str, Any],
+    out: Path,
+    entry: dict[str, Any],
+    references: dict[str, GraphSpec],
+) -> ExportResult:
     partial = _prepare(out)
     try:
         graphs = {

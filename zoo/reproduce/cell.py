@@ -20,6 +20,7 @@ import numpy as np
 
 import zoo
 from zoo.checkpoint import CONFIG, training_finished
+from zoo.claim import claim
 from zoo.errors import InputError
 from zoo.files import write_json
 from zoo.reproduce.cells import Cell
@@ -90,7 +91,11 @@ def run_cell(task: CellTask) -> dict[str, Any]:
     record = read_record(task)
     if record is not None:
         return record
+    with claim(task.folder, "zoo reproduce"):
+        return _run(task)
 
+
+def _run(task: CellTask) -> dict[str, Any]:
     start = time.perf_counter()
     trained = _train(task)
     steps = {"train": time.perf_counter() - start}

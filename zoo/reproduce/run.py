@@ -10,6 +10,7 @@ __all__ = [
 ]
 
 import dataclasses
+import functools
 import multiprocessing
 import time
 from dataclasses import dataclass
@@ -21,6 +22,7 @@ from zoo.data import build_dataset, load_recipe
 from zoo.data.recipe import Recipe
 from zoo.errors import InputError
 from zoo.files import write_json
+from zoo.interrupt import Interrupted, init_worker, run_in_worker
 from zoo.machine import describe_machine
 from zoo.reproduce.cell import CellTask, read_record, run_cell
 from zoo.reproduce.cells import TABLES, Cell, Table
@@ -151,7 +153,15 @@ def reproduce(
     todo = [task for task in tasks if task.cell in selected]
     # The longest trainings first, so that the workers finish together.
     todo.sort(key=lambda task: -task.training.get("max_epochs", 0) * task.cell.trainings)
-    _run(todo, workers)
+    try:
+        _run(todo, workers)
+    except Interrupted as stop:
+        done = sum(read_record(task) is not None for task in todo)
+        raise Interrupted(
+            stop.signum,
+            f"{done} of {len(todo)} cells finished under {root}, the others keep their last "
+            "checkpoints; the same command resumes them",
+        ) from None
 
     records: dict[str, list[dict[str, Any]]] = {}
     folders: dict[str, dict[str, Path]] = {}
@@ -224,6 +234,10 @@ def _run(tasks: list[CellTask], workers: int) -> None:
                 progress.advance(bar)
             return
         context = multiprocessing.get_context("spawn")
-        with context.Pool(min(workers, len(tasks)), maxtasksperchild=1) as pool:
-            for _ in pool.imap_unordered(run_cell, tasks):
+        # Leaving the block early (a stop, an error) terminates the pool: each worker stops
+        # at once, its checkpoints whole, and a rerun resumes its cell.
+        with context.Pool(
+            min(workers, len(tasks)), initializer=init_worker, maxtasksperchild=1
+        ) as pool:
+            for _ in pool.imap_unordered(functools.partial(run_in_worker, run_cell), tasks):
                 progress.advance(bar)
