@@ -135,6 +135,18 @@ def test_no_worker_outlives_a_killed_build(reference, tmp_path):
     _wait_for(lambda: not _group_alive(build.pid), seconds=5)
 
 
+def test_a_stopped_reproduce_stops_its_cells(tmp_path):
+    command = _zoo("reproduce", "table1", "--quick", "--root", tmp_path, "--workers", 2,
+                   "--column", "param-k1", "--family", "gaussian", "--family", "flow")  # fmt: skip
+    reproduce = _start(command)
+    _wait_for(lambda: any(tmp_path.glob("param-k1/*/train_log.jsonl")))
+    os.killpg(reproduce.pid, signal.SIGINT)
+    _, err = reproduce.communicate(timeout=30)
+    assert reproduce.returncode == 130 and err.count("\n") == 1
+    assert err.startswith("stopped by SIGINT: ") and "the same command resumes them" in err
+    _wait_for(lambda: not _group_alive(reproduce.pid), seconds=5)
+
+
 @pytest.fixture(scope="module")
 def scalar(tmp_path_factory):
     r"""A scalar dataset and a gmm trained on it without a stop."""
