@@ -151,10 +151,13 @@ def test_eval_scores_the_epistemic_uncertainty_of_every_row(built, ensembles):
 def test_identical_members_have_no_epistemic_uncertainty(built, tmp_path):
     runs = [_run(built, "gmm")] * 2
     result = make_ensemble(runs, tmp_path / "run")
-    model = DensityModel.load(export_run(result.folder, tmp_path / "export").folder)
-    x, eps = (t.numpy() for t in _test_rows(built, rows=10))
-    np.testing.assert_allclose(model.epistemic(x, 16, seed=1), 0.0, atol=1e-6)
-    np.testing.assert_allclose(model.disagreement(x, eps), 0.0, atol=1e-6)
+    ensemble = load_model(result.folder)
+    x, eps = _test_rows(built, rows=10)
+    with torch.no_grad():
+        score = ensemble.epistemic(x, ensemble.sample(x, 16, torch.Generator().manual_seed(1)))
+        members = ensemble.member_log_prob(x, eps)
+    np.testing.assert_allclose(score.numpy(), 0.0, atol=1e-6)
+    np.testing.assert_allclose(members[:, 0].numpy(), members[:, 1].numpy())
     metrics = evaluate_run(result.folder, plots=False)
     assert np.isfinite(metrics["nll"]["nll"])
     assert abs(metrics["epistemic"]["mean"]) < 1e-6
