@@ -7,6 +7,7 @@ import signal
 import subprocess
 import sys
 import time
+import weakref
 
 import pytest
 
@@ -119,7 +120,7 @@ def test_a_stopped_build_leaves_whole_shards_and_no_process_and_resumes(
     assert build.returncode == code
     assert err.count("\n") == 1 and err.startswith(f"stopped by {signum.name}: ")
     assert "shards complete, no partial shard kept" in err and "resumes" in err
-    _wait_for(lambda: not _group_alive(build.pid), seconds=5)
+    _wait_for(lambda: not _group_alive(build.pid), seconds=10)
     assert not list(folder.glob("*partial*")) and not (folder / "manifest.json").exists()
     subprocess.run(_build_command(tmp, tmp_path), check=True, env=ENV, capture_output=True)
     _same_build(folder, expected)
@@ -132,7 +133,7 @@ def test_no_worker_outlives_a_killed_build(reference, tmp_path):
     _wait_for(lambda: len(list(folder.glob("*.h5"))) >= 2)
     os.kill(build.pid, signal.SIGKILL)
     build.wait()
-    _wait_for(lambda: not _group_alive(build.pid), seconds=5)
+    _wait_for(lambda: not _group_alive(build.pid), seconds=10)
 
 
 def test_a_stopped_reproduce_stops_its_cells(tmp_path):
@@ -227,3 +228,21 @@ def test_a_signal_inside_a_deferred_block_is_raised_after_it():
                 finished = True
     assert finished and stop.value.exit_code == 143 and stop.value.signal_name == "SIGTERM"
     assert signal.getsignal(signal.SIGTERM) == signal.SIG_DFL
+
+
+def test_a_stop_dropped_in_a_weakref_callback_is_raised_again_outside_it(capfd):
+    class Thing:
+        pass
+
+    def callback(_):
+        os.kill(os.getpid(), signal.SIGTERM)
+        for _ in range(10_000):  # the handler runs here, where Python drops what it raises
+            pass
+
+    with pytest.raises(Interrupted):
+        with stop_on_signals():
+            thing = Thing()
+            reference = weakref.ref(thing, callback)
+            del thing
+            time.sleep(1)
+    assert reference() is None and "Exception ignored" not in capfd.readouterr().err

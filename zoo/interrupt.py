@@ -18,6 +18,7 @@ __all__ = [
 
 import os
 import signal
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -28,6 +29,7 @@ from typing import Any
 
 SIGNALS = (signal.SIGINT, signal.SIGTERM)
 PARENT_POLL_SECONDS = 0.2
+RESEND_SECONDS = 0.01
 STOP_SECONDS = 5.0
 r"""How long stopped workers get to exit before they are killed."""
 
@@ -62,6 +64,23 @@ def _raise(signum: int, frame: FrameType | None) -> None:
     raise Interrupted(signum)
 
 
+def _redeliver(hook: Callable[[Any], None]) -> Callable[[Any], None]:
+    r"""An unraisable-exception hook that, for an :class:`Interrupted` raised where it cannot
+    propagate (in a weakref callback or a finaliser, which Python reports and drops), sends
+    the signal again to land in code that can, and hands anything else to ``hook``."""
+
+    def handle(unraisable: Any) -> None:
+        if isinstance(unraisable.exc_value, Interrupted):
+            # From another thread, after a moment: sent from here, the signal's handler would
+            # run inside this hook, where Python drops what it raises once more.
+            resend = (os.getpid(), unraisable.exc_value.signum)
+            threading.Timer(RESEND_SECONDS, os.kill, resend).start()
+            return
+        hook(unraisable)
+
+    return handle
+
+
 def _in_main_thread() -> bool:
     return threading.current_thread() is threading.main_thread()
 
@@ -75,13 +94,16 @@ def stop_on_signals() -> Iterator[None]:
         yield
         return
     previous = {signum: signal.getsignal(signum) for signum in SIGNALS}
+    hook = sys.unraisablehook
     for signum in SIGNALS:
         signal.signal(signum, _raise)
+    sys.unraisablehook = _redeliver(hook)
     try:
         yield
     finally:
         for signum, handler in previous.items():
             signal.signal(signum, handler)
+        sys.unraisablehook = hook
 
 
 @contextmanager
@@ -112,6 +134,7 @@ def init_worker() -> None:
     runs; and the worker stops itself when its parent is gone, even after ``kill -9``."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, _stop_worker)
+    sys.unraisablehook = _redeliver(sys.unraisablehook)
     threading.Thread(target=_watch_parent, args=(os.getppid(),), daemon=True).start()
 
 
