@@ -10,9 +10,9 @@ __all__ = [
 ]
 
 import dataclasses
-import functools
 import multiprocessing
 import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -22,7 +22,7 @@ from zoo.data import build_dataset, load_recipe
 from zoo.data.recipe import Recipe
 from zoo.errors import InputError
 from zoo.files import write_json
-from zoo.interrupt import Interrupted, init_worker, run_in_worker
+from zoo.interrupt import Interrupted, init_worker, run_in_worker, stop_pool
 from zoo.machine import describe_machine
 from zoo.reproduce.cell import CellTask, read_record, run_cell
 from zoo.reproduce.cells import TABLES, Cell, Table
@@ -233,11 +233,21 @@ def _run(tasks: list[CellTask], workers: int) -> None:
                 run_cell(task)
                 progress.advance(bar)
             return
-        context = multiprocessing.get_context("spawn")
-        # Leaving the block early (a stop, an error) terminates the pool: each worker stops
-        # at once, its checkpoints whole, and a rerun resumes its cell.
-        with context.Pool(
-            min(workers, len(tasks)), initializer=init_worker, maxtasksperchild=1
-        ) as pool:
-            for _ in pool.imap_unordered(functools.partial(run_in_worker, run_cell), tasks):
+        # One cell per worker process, started fresh. On a stop or an error the pool is
+        # stopped at once: each worker ends its cell with its checkpoints whole, and a rerun
+        # resumes it.
+        pool = ProcessPoolExecutor(
+            min(workers, len(tasks)),
+            mp_context=multiprocessing.get_context("spawn"),
+            initializer=init_worker,
+            max_tasks_per_child=1,
+        )
+        try:
+            futures = [pool.submit(run_in_worker, run_cell, task) for task in tasks]
+            for future in as_completed(futures):
+                future.result()
                 progress.advance(bar)
+        except BaseException:
+            stop_pool(pool)
+            raise
+        pool.shutdown()
