@@ -158,14 +158,19 @@ def test_learning_rate_schedule():
 
 def test_early_stopping_counts_in_the_second_half_only(quickstart, tmp_path, monkeypatch):
     # A validation NLL that never improves after the first epoch: every later epoch is stale.
-    monkeypatch.setattr(training, "mean_nll", lambda model, condition, residual: 1.0)
+    monkeypatch.setattr(training, "mean_nll", lambda model, rows: 1.0)
     config = TrainConfig(max_epochs=10, batch_size=1000, warmup_epochs=1, patience=2)
     result = train(quickstart, "gaussian", out=tmp_path / "run", config=config, progress=False)
     assert result.stopped_early and result.epochs == 7
 
 
-def test_two_gloo_processes_match_one(quickstart, tmp_path):
-    common = [quickstart, "--family", "gmm", "--max-epochs", "2", "--batch-size", "500"]
+@pytest.mark.parametrize(
+    "streamed", [[], ["--memory-budget", "0", "--streams", "2"]], ids=["memory", "streamed"]
+)
+def test_two_gloo_processes_match_one(quickstart, tmp_path, streamed):
+    # Streamed, each process reads one of the two training shards, and the single process reads
+    # both streams.
+    common = [quickstart, "--family", "gmm", "--max-epochs", "2", "--batch-size", "500", *streamed]
     environment = {**os.environ, "OMP_NUM_THREADS": "1"}
     single = subprocess.run(
         [sys.executable, "-m", "zoo", "train", *map(str, common), "--out", str(tmp_path / "one")],

@@ -118,6 +118,17 @@ def train_command(
     patience: Annotated[
         int, typer.Option(help="Early-stopping patience (epochs, in the second half).")
     ] = 20,
+    memory_budget: Annotated[
+        float,
+        typer.Option(help="GB of float32 train + val rows above which they stream from shards."),
+    ] = 1.0,
+    streams: Annotated[
+        int | None,
+        typer.Option(help="Streams of a streamed split, which fix its order [one per process]."),
+    ] = None,
+    loader_workers: Annotated[
+        int, typer.Option(help="Processes reading a streamed split ahead of each stream.")
+    ] = 0,
     width: Annotated[int | None, typer.Option(help="Encoder width.")] = None,
     depth: Annotated[int | None, typer.Option(help="Encoder depth.")] = None,
     components: Annotated[
@@ -158,10 +169,13 @@ def train_command(
             learning_rate=learning_rate,
             patience=patience,
             seed=seed,
+            memory_budget=memory_budget,
+            streams=streams,
         ),
         hyperparameters={k: v for k, v in options.items() if v is not None},
         resume=resume,
         root=root,
+        workers=loader_workers,
     )
     how = "stopped early" if result.stopped_early else "finished"
     console.print(

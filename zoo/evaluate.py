@@ -9,6 +9,7 @@ __all__ = [
     "numpy_grid_log_prob",
     "numpy_log_prob",
     "numpy_sample",
+    "split_log_prob",
 ]
 
 from collections.abc import Callable
@@ -37,6 +38,9 @@ r"""An ensemble's epistemic score of every row of the split ``zoo eval`` scored,
 EPISTEMIC_SAMPLES = 64
 # Rows per forward pass: the discretized family holds every bin's activations for each row.
 ROWS_PER_PASS = 4096
+HEAD_ROWS = 2000
+r"""The first rows of a split whose conditions are kept whole: those the grid and sampled metrics
+score by default (:func:`zoo.metrics.evaluate`) and the density figure draws."""
 
 
 def _tensor(array: np.ndarray) -> torch.Tensor:
@@ -98,7 +102,13 @@ def epistemic_scores(
     """
     if not hasattr(model, "epistemic"):
         raise InputError(f"the {model.family} family has no epistemic score: not an ensemble")
-    generator = torch.Generator().manual_seed(seed)
+    return _epistemic(model, condition, samples, torch.Generator().manual_seed(seed))
+
+
+@torch.no_grad()
+def _epistemic(
+    model: DensityModel, condition: np.ndarray, samples: int, generator: torch.Generator
+) -> np.ndarray:
     # Every member scores every sample of every row: fewer rows per pass than log_prob's.
     rows = max(1, ROWS_PER_PASS // samples)
     parts = []
@@ -170,9 +180,11 @@ def _evaluate(
             f"but {run} models K = {model.K} and conditions {model.spec.condition_shape}"
         )
     names = dataset.label_names
-    arrays = dataset.split(split).load(truth=dataset.has_truth, labels=bool(names))
+    head = max(HEAD_ROWS, calibration_rows or 0)
+    arrays = _read_split(model, dataset, split, head, epistemic_samples)
     truth = {key: arrays[key] for key in TRUTH_KEYS} if dataset.has_truth else None
     log_prob, grid_fn = numpy_log_prob(model), numpy_grid_log_prob(model)
+    labels = {label: arrays[label] for label in names}
     metrics = evaluate(
         log_prob,
         arrays["condition"],
@@ -180,12 +192,13 @@ def _evaluate(
         dataset.bounds,
         truth=truth,
         grid_fn=grid_fn,
-        labels={label: arrays[label] for label in names},
+        labels=labels,
         label_names=names,
         sample_fn=numpy_sample(model),
         samples=samples,
         calibration_bins=calibration_bins,
         calibration_rows=calibration_rows,
+        log_prob=arrays["log_prob_model"],
     )
     metrics = {
         "model_id": config["model_id"],
@@ -194,10 +207,9 @@ def _evaluate(
         "split": split,
         **metrics,
     }
-    if hasattr(model, "epistemic"):
-        scores = epistemic_scores(model, arrays["condition"], epistemic_samples)
+    if "epistemic" in arrays:
+        scores = arrays["epistemic"]
         np.save(run / EPISTEMIC, scores)
-        labels = {label: arrays[label] for label in names}
         metrics["epistemic"] = {
             "samples": epistemic_samples,
             **epistemic_summary(scores, labels, names),
@@ -219,6 +231,46 @@ def _evaluate(
             grid_fn=grid_fn,
         )
     return metrics
+
+
+def _read_split(
+    model: DensityModel, dataset: Dataset, split: str, head: int, epistemic_samples: int
+) -> dict[str, np.ndarray]:
+    r"""Reads a split one shard at a time, so that memory is a shard's whatever the split's
+    size: the model's log-density of every row (``log_prob_model``), an ensemble's epistemic
+    score of every row (``epistemic``), the truth and labels of every row, and the conditions
+    and residuals of the first ``head`` rows."""
+    log_prob = numpy_log_prob(model)
+    generator = torch.Generator().manual_seed(0)
+    ensemble = hasattr(model, "epistemic")
+    parts: dict[str, list[np.ndarray]] = {}
+    kept = 0
+    names = dataset.label_names
+    for shard in dataset.split(split).batches(truth=dataset.has_truth, labels=bool(names)):
+        condition, residual = shard.pop("condition"), shard.pop("residual")
+        shard["log_prob_model"] = log_prob(condition, residual)
+        if ensemble:
+            shard["epistemic"] = _epistemic(model, condition, epistemic_samples, generator)
+        if kept < head:
+            shard["condition"], shard["residual"] = (
+                condition[: head - kept],
+                residual[: head - kept],
+            )
+            kept += len(shard["residual"])
+        for key, value in shard.items():
+            parts.setdefault(key, []).append(value)
+    return {key: np.concatenate(values) for key, values in parts.items()}
+
+
+def split_log_prob(model: DensityModel, dataset: Dataset, split: str) -> np.ndarray:
+    r"""The model's log-density of every row of a split, in order, read one shard at a time."""
+    log_prob = numpy_log_prob(model)
+    return np.concatenate(
+        [
+            log_prob(shard["condition"], shard["residual"])
+            for shard in dataset.split(split).batches()
+        ]
+    )
 
 
 def metrics_table(metrics: dict[str, Any]) -> "Table":

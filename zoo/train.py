@@ -5,6 +5,9 @@ validation NLL in the schedule's second half, best and last checkpoints, bit-exa
 a JSONL log, and a guard that stops on a non-finite loss and keeps the last good checkpoint.
 Under ``torchrun`` each process takes an equal share of every global batch and gradients are
 averaged with gloo, so N processes compute what one process computes on the same global batch.
+
+A split larger than the memory budget streams from its shards (:mod:`zoo.train_input`): each
+process reads its own shards, and memory does not grow with the data.
 """
 
 __all__ = ["TrainConfig", "TrainResult", "TrainingDiverged", "learning_rate", "mean_nll", "train"]
@@ -41,6 +44,9 @@ from zoo.errors import InputError
 from zoo.files import sha256_file
 from zoo.interrupt import Interrupted, deferred_signals
 from zoo.models import DataSpec, DensityModel, family_class
+from zoo.train_input import MemoryRows, StreamedRows, split_bytes, split_files
+
+Rows = MemoryRows | StreamedRows
 
 LOG = "train_log.jsonl"
 EVAL_BATCH = 8192
@@ -65,6 +71,11 @@ class TrainConfig:
             second half of the schedule only: before it a stale validation NLL is mostly the
             noise of large steps, which the decay of the learning rate still removes.
         seed: Seed of the initial weights and of every epoch's shuffle.
+        memory_budget: Gigabytes of float32 training and validation rows above which they
+            stream from their shards instead of being loaded (0: always stream).
+        streams: The streams a streamed split is read in, which with the seed fix its order
+            (:mod:`zoo.data.stream`); by default one per process. One process given the
+            streams of N processes takes the same steps as they do.
     """
 
     max_epochs: int = 100
@@ -75,6 +86,8 @@ class TrainConfig:
     clip_norm: float = 5.0
     patience: int = 20
     seed: int = 0
+    memory_budget: float = 1.0
+    streams: int | None = None
 
     def __post_init__(self) -> None:
         for name in ("max_epochs", "batch_size", "patience"):
@@ -82,6 +95,10 @@ class TrainConfig:
                 raise InputError(f"{name} must be at least 1, got {getattr(self, name)}")
         if not self.learning_rate > 0:
             raise InputError(f"learning_rate must be positive, got {self.learning_rate}")
+        if not self.memory_budget >= 0:
+            raise InputError(f"memory_budget must be 0 or more, got {self.memory_budget}")
+        if self.streams is not None and self.streams < 1:
+            raise InputError(f"streams must be at least 1, got {self.streams}")
 
 
 @dataclass(frozen=True)
@@ -129,18 +146,75 @@ def _load_split(data: Dataset, split: str, model: DensityModel) -> tuple[Tensor,
     return torch.from_numpy(condition), torch.from_numpy(residual), dropped
 
 
+def _sum_over_processes(array: np.ndarray) -> np.ndarray:
+    if not dist.is_initialized():
+        return array
+    total = torch.from_numpy(np.ascontiguousarray(array, dtype=np.float64))
+    dist.all_reduce(total)
+    return total.numpy()
+
+
+def _rows(
+    data: Dataset,
+    model: DensityModel,
+    config: TrainConfig,
+    rank: int,
+    world: int,
+    workers: int,
+) -> tuple[Rows, Rows, int]:
+    r"""The training and validation rows, in memory or streamed by the budget; sets the
+    model's standardisation from the training rows, and counts those a bounded family drops.
+    """
+    if not config.streams:
+        condition, residual, dropped = _load_split(data, "train", model)
+        val_condition, val_residual, _ = _load_split(data, "val", model)
+        model.set_normalisation(condition.numpy(), residual.numpy())
+        return (
+            MemoryRows(condition, residual, config.batch_size, config.seed, rank, world),
+            MemoryRows(val_condition, val_residual, EVAL_BATCH, config.seed, rank, world),
+            dropped,
+        )
+    shards = split_files(data, "train")
+    if config.streams % world or config.streams > len(shards):
+        raise InputError(
+            f"{config.streams} streams must be a multiple of the {world} processes and at most "
+            f"the training split's {len(shards)} shards"
+        )
+    bounds = None
+    if model.bounded:
+        bounds = (np.asarray(model.spec.lower), np.asarray(model.spec.upper))
+    shape, K = data.condition_shape, data.K
+    train_rows = StreamedRows(
+        shards, shape, K, bounds, config.batch_size, config.seed, config.streams, rank, world,
+        workers,
+    )  # fmt: skip
+    val_rows = StreamedRows(
+        split_files(data, "val"), shape, K, bounds, EVAL_BATCH, config.seed, 1, rank, world
+    )
+    model.set_standardisation(*train_rows.count(_sum_over_processes, model.spec.is_image))
+    dropped = sum(shard.rows for shard in shards) - train_rows.rows
+    return train_rows, val_rows, dropped
+
+
+def _streams(data: Dataset, config: TrainConfig, world: int) -> int | None:
+    r"""The streams of a streamed training split, by default one per process; :py:`None`
+    where the rows fit the memory budget."""
+    rows = split_bytes(data, "train") + split_bytes(data, "val")
+    if rows <= config.memory_budget * 1e9:
+        return None
+    return config.streams or world
+
+
 @torch.no_grad()
-def mean_nll(model: DensityModel, condition: Tensor, residual: Tensor) -> float:
+def mean_nll(model: DensityModel, rows: Rows) -> float:
     r"""Mean NLL of rows; under torchrun each process scores a share and the sums are joined."""
-    rank, world = (dist.get_rank(), dist.get_world_size()) if dist.is_initialized() else (0, 1)
     was_training = model.training
     model.eval()
     total = torch.zeros(2, dtype=torch.float64)
-    for start in range(rank * EVAL_BATCH, len(residual), world * EVAL_BATCH):
-        batch = slice(start, start + EVAL_BATCH)
-        log_prob = model.log_prob(condition[batch], residual[batch])
+    for condition, residual in rows.scored(EVAL_BATCH):
+        log_prob = model.log_prob(condition, residual)
         total += torch.stack([-log_prob.double().sum(), torch.tensor(len(log_prob))])
-    if world > 1:
+    if dist.is_initialized():
         dist.all_reduce(total)
     model.train(was_training)
     return float(total[0] / total[1])
@@ -178,6 +252,7 @@ def train(
     root: Path = Path("datasets"),
     progress: bool = True,
     model_id: str | None = None,
+    workers: int = 0,
 ) -> TrainResult:
     r"""Trains one family on a built dataset and writes its run folder.
 
@@ -191,6 +266,8 @@ def train(
         root: Folder of datasets named by ``name@version``.
         progress: Show a progress bar.
         model_id: The run's name in cards and exports; defaults to ``<family>.<dataset name>``.
+        workers: Processes reading a streamed split ahead of each stream; they do not change
+            what is read.
 
     Raises:
         InputError: Unknown family or option, a dataset that cannot be read, a run folder that
@@ -210,28 +287,30 @@ def train(
         )
     except (TypeError, ValueError) as error:
         raise InputError(f"cannot build family {family!r}: {error}") from None
-    condition, residual, dropped = _load_split(data, "train", model)
-    val_condition, val_residual, _ = _load_split(data, "val", model)
-    model.set_normalisation(condition.numpy(), residual.numpy())
-    run_config = _run_config(data, family, model, config, model_id)
-    run_config["training"]["rows_outside_bounds_dropped"] = dropped
-
+    if workers < 0:
+        raise InputError(f"workers must be 0 or more, got {workers}")
+    config = dataclasses.replace(config, streams=_streams(data, config, world))
     # One run per folder: a second command on it is refused until this one ends. Only rank 0
     # writes the folder, so only it claims it.
-    with ExitStack() as claimed:
+    with ExitStack() as stack:
         if rank == 0:
-            claimed.enter_context(claim(folder, "zoo train"))
+            stack.enter_context(claim(folder, "zoo train"))
+        train_rows, val_rows, dropped = _rows(data, model, config, rank, world, workers)
+        if isinstance(train_rows, StreamedRows):
+            stack.callback(train_rows.close)
+            stack.callback(val_rows.close)
+        run_config = _run_config(data, family, model, config, model_id)
+        run_config["training"]["rows_outside_bounds_dropped"] = dropped
         return _fit(
-            folder, model, (condition, residual), (val_condition, val_residual), config,
-            run_config, resume, rank, world, progress,
-        )  # fmt: skip
+            folder, model, train_rows, val_rows, config, run_config, resume, rank, world, progress
+        )
 
 
 def _fit(
     folder: Path,
     model: DensityModel,
-    train_split: tuple[Tensor, Tensor],
-    val_split: tuple[Tensor, Tensor],
+    train_rows: Rows,
+    val_rows: Rows,
     config: TrainConfig,
     run_config: dict[str, Any],
     resume: bool,
@@ -256,8 +335,13 @@ def _fit(
 
     start = time.perf_counter()
     if not model.trainable:
-        model.fit(train_split[1].numpy())
-        val_nll = mean_nll(model, *val_split)
+        residual = (
+            train_rows.residual.numpy()
+            if isinstance(train_rows, MemoryRows)
+            else train_rows.residuals()
+        )
+        model.fit(residual)
+        val_nll = mean_nll(model, val_rows)
         if rank == 0:
             save_model(folder, model, run_config)
             _append_log(folder, {"epoch": 0, "val_nll": val_nll, "seconds": 0.0})
@@ -275,7 +359,7 @@ def _fit(
 
     try:
         _epochs(
-            folder, network, model, optimizer, state, train_split, val_split, config,
+            folder, network, model, optimizer, state, train_rows, val_rows, config,
             run_config, rank, world, progress,
         )  # fmt: skip
     except Interrupted as stop:
@@ -303,8 +387,8 @@ def _epochs(
     model: DensityModel,
     optimizer: torch.optim.Optimizer,
     state: dict[str, Any],
-    train_split: tuple[Tensor, Tensor],
-    val_split: tuple[Tensor, Tensor],
+    train_rows: Rows,
+    val_rows: Rows,
     config: TrainConfig,
     run_config: dict[str, Any],
     rank: int,
@@ -325,8 +409,8 @@ def _epochs(
         task = bar.add_task("train", total=config.max_epochs, completed=state["epoch"], nll="")
         while state["epoch"] < config.max_epochs and state["stale_epochs"] < config.patience:
             epoch_start = time.perf_counter()
-            train_nll = _epoch(network, model, optimizer, *train_split, config, state, world, rank)
-            val_nll = mean_nll(model, *val_split)
+            train_nll = _epoch(network, model, optimizer, train_rows, config, state, world)
+            val_nll = mean_nll(model, val_rows)
             if not math.isfinite(val_nll):
                 raise TrainingDiverged(
                     f"validation NLL is {val_nll} after epoch {state['epoch'] + 1}; the last "
@@ -366,31 +450,31 @@ def _epoch(
     network: torch.nn.Module,
     model: DensityModel,
     optimizer: torch.optim.Optimizer,
-    condition: Tensor,
-    residual: Tensor,
+    train_rows: Rows,
     config: TrainConfig,
     state: dict[str, Any],
     world: int,
-    rank: int,
 ) -> float:
     r"""One pass over the shuffled training rows; returns the mean training NLL."""
     model.train()
-    order = torch.randperm(
-        len(residual),
-        generator=torch.Generator().manual_seed(config.seed * 100_003 + state["epoch"]),
-    )
-    steps = math.ceil(len(residual) / config.batch_size)
     total, rows = 0.0, 0
-    for index in range(steps):
-        batch = order[index * config.batch_size : (index + 1) * config.batch_size]
-        share = batch[rank::world]
+    filler: tuple[Tensor, Tensor] | None = None
+    for condition, residual, batch_rows in train_rows.epoch(state["epoch"]):
         for group in optimizer.param_groups:
-            group["lr"] = learning_rate(config, state["step"], steps)
+            group["lr"] = learning_rate(config, state["step"], train_rows.steps)
+        empty = not len(residual)
+        if empty and filler is not None:
+            # A process whose streams ran out still takes part in the gradient's all-reduce,
+            # with one row of no weight (which still enters an image encoder's batch moments).
+            condition, residual = filler
+        filler = condition[:1], residual[:1]
         # The model's forward is its log_prob, so the wrapper and the bare model are called alike.
-        log_prob = network(condition[share], residual[share])
+        log_prob = network(condition, residual)
+        if empty:
+            log_prob = log_prob * 0.0
         # Summed over this process's share and divided by the global batch, so that averaging
         # over processes yields exactly the single-process mean.
-        loss = -log_prob.sum() / len(batch) * world
+        loss = -log_prob.sum() / batch_rows * world
         finite = torch.tensor(float(torch.isfinite(loss)))
         if world > 1:
             dist.all_reduce(finite, op=dist.ReduceOp.MIN)
@@ -405,7 +489,7 @@ def _epoch(
         optimizer.step()
         state["step"] += 1
         total += float(-log_prob.detach().sum())
-        rows += len(share)
+        rows += 0 if empty else len(residual)
     if world > 1:
         joined = torch.tensor([total, rows], dtype=torch.float64)
         dist.all_reduce(joined)

@@ -34,6 +34,7 @@ def evaluate(
     label_names: Mapping[str, Sequence[str]] | None = None,
     sample_fn: SampleFn | None = None,
     samples: int = DEFAULT_SAMPLES,
+    log_prob: np.ndarray | None = None,
 ) -> dict[str, Any]:
     r"""Evaluates a conditional density on test rows: every metric, as plain JSON values.
 
@@ -77,6 +78,10 @@ def evaluate(
         label_names: The names of each label's values.
         sample_fn: The model's sampler, for the calibration and the marginal distance.
         samples: The draws per row behind those metrics' bin probabilities.
+        log_prob: The model's log-density of every row, computed by the caller from a split
+            read shard by shard; ``condition`` and ``residual`` then hold only the first rows,
+            at least those the grid and sampled metrics score, and ``truth`` and ``labels``
+            every row.
 
     Returns:
         A dictionary with :py:`K`, :py:`rows`, :py:`bounds` (:py:`lower`, :py:`upper`),
@@ -90,13 +95,20 @@ def evaluate(
 
     if max_rows < 1:
         raise ValueError(f"max_rows must be positive, got {max_rows}")
-    log_prob = np.concatenate(
-        [np.empty(0)]
-        + [_call(log_prob_fn, condition[b], residual[b]) for b in _blocks(len(residual), max_rows)]
-    )
+    if log_prob is None:
+        log_prob = np.concatenate(
+            [np.empty(0)]
+            + [
+                _call(log_prob_fn, condition[b], residual[b])
+                for b in _blocks(len(residual), max_rows)
+            ]
+        )
+    elif len(log_prob) < len(residual):
+        raise ValueError(f"log_prob has {len(log_prob)} rows, residual {len(residual)}")
     if truth is not None and "log_prob" not in truth:
         raise ValueError("truth lacks 'log_prob', the true log-density of every row's residual")
     nll = nll_summary(log_prob, None if truth is None else truth["log_prob"])
+    head = None if truth is None else {key: value[: len(residual)] for key, value in truth.items()}
 
     parts: dict[str, Any] = {"hellinger": None, "marginal_hellinger": None, "calibration": None}
     if K in _DEFAULTS:
@@ -107,7 +119,7 @@ def evaluate(
                 _on_grid(log_prob_fn, grid_fn, grid, max_rows),
                 condition,
                 grid=grid,
-                truth=truth,
+                truth=head,
                 hellinger_rows=_rows(hellinger_rows, h_rows, len(residual)),
                 max_rows=max_rows,
             )
@@ -127,7 +139,7 @@ def evaluate(
     lower, upper = (np.asarray(b, dtype=np.float64).reshape(-1) for b in bounds)
     result = {
         "K": K,
-        "rows": len(residual),
+        "rows": len(log_prob),
         "bounds": {"lower": lower, "upper": upper},
         "nll": nll,
         **parts,

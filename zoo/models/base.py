@@ -99,13 +99,31 @@ class DensityModel(nn.Module):
         condition = np.asarray(condition, dtype=np.float64)
         residual = np.asarray(residual, dtype=np.float64)
         axes = tuple(range(condition.ndim)) if self.spec.is_image else 0
-        mean = np.atleast_1d(condition.mean(axis=axes))
-        std = np.atleast_1d(condition.std(axis=axes))
-        self.condition_mean.copy_(torch.as_tensor(mean, dtype=torch.float32))
-        self.condition_std.copy_(torch.as_tensor(np.where(std > 0, std, 1.0), dtype=torch.float32))
-        std = residual.std(axis=0)
-        self.residual_mean.copy_(torch.as_tensor(residual.mean(axis=0), dtype=torch.float32))
-        self.residual_std.copy_(torch.as_tensor(np.where(std > 0, std, 1.0), dtype=torch.float32))
+        self.set_standardisation(
+            np.atleast_1d(condition.mean(axis=axes)),
+            np.atleast_1d(condition.std(axis=axes)),
+            residual.mean(axis=0),
+            residual.std(axis=0),
+        )
+
+    def set_standardisation(
+        self,
+        condition_mean: np.ndarray,
+        condition_std: np.ndarray,
+        residual_mean: np.ndarray,
+        residual_std: np.ndarray,
+    ) -> None:
+        r"""Sets the standardisation from the training data's moments (raw units): per
+        condition feature, or one pair for image pixels, and per residual axis. A zero
+        standard deviation counts as one."""
+        self.condition_mean.copy_(torch.as_tensor(condition_mean, dtype=torch.float32))
+        self.condition_std.copy_(
+            torch.as_tensor(np.where(condition_std > 0, condition_std, 1.0), dtype=torch.float32)
+        )
+        self.residual_mean.copy_(torch.as_tensor(residual_mean, dtype=torch.float32))
+        self.residual_std.copy_(
+            torch.as_tensor(np.where(residual_std > 0, residual_std, 1.0), dtype=torch.float32)
+        )
 
     def encode(self, x: Tensor) -> Tensor:
         r"""Standardises raw conditions :math:`(B, *C)` and encodes them to :math:`(B, F)`."""

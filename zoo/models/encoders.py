@@ -10,6 +10,8 @@ import math
 
 from torch import Tensor, nn
 
+from zoo.models.batch_norm import GlobalBatchNorm2d
+
 
 class VectorEncoder(nn.Sequential):
     r"""An MLP from standardised vector conditions :math:`(B, F)` to features :math:`(B, W)`.
@@ -29,7 +31,8 @@ class VectorEncoder(nn.Sequential):
 
 class ImageEncoder(nn.Module):
     r"""Convolution / batch-norm / ReLU blocks, each halving the resolution, then a linear layer:
-    from standardised images :math:`(B, H, W)` to features :math:`(B, W_f)`.
+    from standardised images :math:`(B, H, W)` to features :math:`(B, W_f)`. The batch norm
+    takes the moments of the global batch under ``torchrun`` (:class:`GlobalBatchNorm2d`).
 
     Arguments:
         shape: Image shape :math:`(H, W)`.
@@ -45,7 +48,7 @@ class ImageEncoder(nn.Module):
             out = 16 * 2**index
             blocks += [
                 nn.Conv2d(channels, out, 3, stride=2, padding=1),
-                nn.BatchNorm2d(out),
+                GlobalBatchNorm2d(out),
                 nn.ReLU(),
             ]
             channels, size = out, [math.ceil(s / 2) for s in size]

@@ -121,11 +121,17 @@ class SGEDMixture(BackgroundMixture):
             "background": self.background,
         }
 
-    def set_normalisation(self, condition: np.ndarray, residual: np.ndarray) -> None:
-        r"""As :meth:`DensityModel.set_normalisation`, with one residual scale for every axis:
+    def set_standardisation(
+        self,
+        condition_mean: np.ndarray,
+        condition_std: np.ndarray,
+        residual_mean: np.ndarray,
+        residual_std: np.ndarray,
+    ) -> None:
+        r"""As :meth:`DensityModel.set_standardisation`, with one residual scale for every axis:
         the root mean square of the per-axis deviations. A scale per axis would turn a rotation
         of standard units into a shear of raw units."""
-        super().set_normalisation(condition, residual)
+        super().set_standardisation(condition_mean, condition_std, residual_mean, residual_std)
         self.residual_std.fill_(float(self.residual_std.square().mean().sqrt()))
 
     def encoded_mixture(self, h: Tensor) -> tuple[Tensor, ...]:

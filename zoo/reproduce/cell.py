@@ -207,14 +207,13 @@ def _evaluate(task: CellTask, steps: dict[str, float]) -> dict[str, Any]:
     from zoo.card import write_model_card
     from zoo.checkpoint import load_model
     from zoo.data import Dataset
-    from zoo.evaluate import evaluate_run, numpy_log_prob
+    from zoo.evaluate import evaluate_run, split_log_prob
     from zoo.export import export_run
 
     run, export = task.folder, task.folder / "export"
     start = time.perf_counter()
     metrics = evaluate_run(run, data=task.dataset, **task.evaluation)
-    arrays = Dataset.open(task.dataset).split("test").load()
-    log_prob = numpy_log_prob(load_model(run))(arrays["condition"], arrays["residual"])
+    log_prob = split_log_prob(load_model(run), Dataset.open(task.dataset), "test")
     np.save(run / LOG_PROB, log_prob.astype(np.float64))
     steps["evaluate"] = time.perf_counter() - start
 
