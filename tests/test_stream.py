@@ -180,62 +180,30 @@ def _stop_after(epochs, monkeypatch, then=None):
     monkeypatch.setattr(training, "_append_log", append)
 
 
+def _train(data, out, config=STREAMED, **options):
+    return train(data, FAMILY, out, config, BINS, progress=False, **options)
+
+
 def test_streamed_training_resumes_at_an_epoch_boundary_bit_for_bit(sharded, tmp_path):
-    straight = train(
-        sharded,
-        FAMILY,
-        hyperparameters=BINS,
-        out=tmp_path / "straight",
-        config=STREAMED,
-        progress=False,
-    )
+    straight = _train(sharded, tmp_path / "straight")
     config = json.loads((straight.folder / "config.json").read_text())["training"]
     assert config["streams"] == 1 and config["rows_outside_bounds_dropped"] > 0
     with pytest.MonkeyPatch.context() as patch:
         _stop_after(2, patch)
         with pytest.raises(KeyboardInterrupt):
-            train(
-                sharded,
-                FAMILY,
-                hyperparameters=BINS,
-                out=tmp_path / "resumed",
-                config=STREAMED,
-                progress=False,
-            )
-    train(
-        sharded,
-        FAMILY,
-        hyperparameters=BINS,
-        out=tmp_path / "resumed",
-        config=STREAMED,
-        resume=True,
-        progress=False,
-    )
+            _train(sharded, tmp_path / "resumed")
+    _train(sharded, tmp_path / "resumed", resume=True)
     for name in ("model.safetensors", "last.safetensors"):
         assert (straight.folder / name).read_bytes() == (tmp_path / "resumed" / name).read_bytes()
     assert _strip_seconds(straight.folder / "train_log.jsonl") == _strip_seconds(
         tmp_path / "resumed" / "train_log.jsonl"
     )
-    again = train(
-        sharded,
-        FAMILY,
-        hyperparameters=BINS,
-        out=tmp_path / "again",
-        config=STREAMED,
-        progress=False,
-    )
+    again = _train(sharded, tmp_path / "again")
     assert (again.folder / "model.safetensors").read_bytes() == (
         straight.folder / "model.safetensors"
     ).read_bytes()
     in_memory = TrainConfig(max_epochs=4, batch_size=256, warmup_epochs=1)
-    memory = train(
-        sharded,
-        FAMILY,
-        hyperparameters=BINS,
-        out=tmp_path / "memory",
-        config=in_memory,
-        progress=False,
-    )
+    memory = _train(sharded, tmp_path / "memory", in_memory)
     assert json.loads((memory.folder / "config.json").read_text())["training"]["streams"] is None
     # The same rows in another order: the same loss curve in distribution.
     assert abs(memory.best_val_nll - straight.best_val_nll) < 0.05

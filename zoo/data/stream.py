@@ -247,9 +247,6 @@ class BlockReader:
     def __getstate__(self) -> dict[str, Any]:
         return {**self.__dict__, "_open": OrderedDict()}
 
-    def __len__(self) -> int:
-        return len(self.shards)
-
     def __getitem__(self, key: BlockKey) -> Rows:
         epoch, shard, start, stop = key
         try:
