@@ -1,7 +1,7 @@
 """Every model in the loop of simulated TRN flights: fix and filter errors, lost track, timing.
 
-Flies each exported model (by default every family trained on trn-synthetic@1.0.0, with the
-fixed Gaussian + uniform background as current practice) over the benchmark flight with several
+Flies each exported model (by default every family trained on `--dataset`, trn-synthetic@1.0.0
+or trn-loop@1.0.0, with that dataset's fixed Gaussian + uniform background as current practice) over the benchmark flight with several
 seeds (each seed a different procedural map, path, odometry and camera), with
 `zoo.estimators.fly_model`: a particle filter of 1,000 particles and the per-frame fix over 30
 landmarks a frame. Pools the frames of all seeds per model and reports CEP50, p90, RMSE, the
@@ -17,8 +17,17 @@ proposal settings (`FilterSettings`) were chosen on the first 40 frames of seed 
 default seeds leave out. With `--estimator gtsam` each model with Gaussian params also fixes
 every frame by Levenberg-Marquardt on GTSAM factors from the same matches (a row of its own).
 
+`--suite stress` flies instead every flight of flights/stress/ (a water crossing, sparse
+landmarks, strong drift, a bad start, repetitive fields and a photograph of the Moon as the
+map, which needs scikit-image) with three seeds of each recipe's own, every model of
+`STRESS_MODELS` that is exported: per flight and model the errors, lost track, coverage and
+NEES, the windows' true offsets, and after each textureless stretch the frames to re-acquire
+and the filter's re-acquisition events; a learned model is judged against the fixed Gaussian +
+background of its own dataset. It writes benchmarks/results/flight_stress.json.
+
     python benchmarks/flight.py [--seeds 7374 7375 7376] [--frames 200] [--models DIR ...]
-        [--estimator gtsam] [--json FILE]
+        [--dataset trn-synthetic] [--estimator gtsam] [--json FILE]
+    python benchmarks/flight.py --suite stress [--stress-seeds 3] [--models DIR ...]
 """
 
 import os
@@ -47,7 +56,6 @@ from zoo.estimators.navigation import error_summary  # noqa: E402
 from zoo.machine import describe_machine  # noqa: E402
 from zoo.runtime import DensityModel  # noqa: E402
 
-BASELINE = "fixed-gaussian.trn-synthetic"
 FAMILIES = ("fixed-gaussian", "gaussian", "gmm", "discretized", "flow")
 TARGETS = {
     "fix_cep50_reduction": 0.50,
@@ -214,8 +222,171 @@ def table(title: str, rows: dict) -> Table:
     return out
 
 
+def moon_map(recipe_folder: Path) -> None:
+    """Writes the moon flight's map, scikit-image's photograph of the Moon's surface, beside
+    its recipe, once."""
+    path = recipe_folder / "moon.npy"
+    if path.exists():
+        return
+    try:
+        import skimage.data
+    except ImportError:
+        raise SystemExit(
+            "the moon flight's map is scikit-image's photograph: pip install scikit-image"
+        ) from None
+    np.save(path, skimage.data.moon())
+
+
+def reacquisition_summary(per_seed: list[dict], name: str) -> dict:
+    """A model's textureless stretches over every seed: how many, the frames each took to
+    re-acquire, how many never did, and the re-acquisition events of its filter."""
+    stretches = [s for seed in per_seed for s in seed["models"][name]["textureless"]]
+    frames = [s["frames"] for s in stretches if s["frames"] is not None]
+    events = [e for seed in per_seed for e in seed["models"][name]["reacquisitions"]]
+    offsets = [seed["models"][name]["window_offset"] for seed in per_seed]
+    return {
+        "stretches": len(stretches),
+        "never_reacquired": sum(s["frames"] is None for s in stretches),
+        "frames_mean": float(np.mean(frames)) if frames else None,
+        "frames_max": max(frames) if frames else None,
+        "drift_max": max((s["drift"] for s in stretches), default=None),
+        "events": len(events),
+        "window_offset_max": max(o["max"] for o in offsets),
+        "window_offset_p99": max(o["p99"] for o in offsets),
+    }
+
+
+STRESS_MODELS = tuple(
+    Path("export") / f"{family}.{dataset}"
+    for dataset in ("trn-loop", "trn-synthetic")
+    for family in ("fixed-gaussian", "gmm")
+)
+
+
+def stress(args, console) -> None:
+    """Flies every model over each flight of flights/stress/ with three seeds of its own and
+    writes benchmarks/results/flight_stress.json; a learned model is judged against the fixed
+    Gaussian + background of its own dataset."""
+    recipes = sorted(Path("flights/stress").glob("*.toml"))
+    moon_map(Path("flights/stress"))
+    folders = args.models or [folder for folder in STRESS_MODELS if folder.is_dir()]
+    models = {}
+    for folder in folders:
+        model = DensityModel.load(folder)
+        models[model.model_id] = model
+    settings = FilterSettings(particles=args.particles)
+    flights, targets = {}, []
+    for path in recipes:
+        recipe = load_flight_recipe(path)
+        if args.frames is not None:
+            recipe = dataclasses.replace(recipe, frames=args.frames)
+        seeds = [recipe.seed + k for k in range(args.stress_seeds)]
+        per_seed = fly_seeds(recipe, seeds, models, settings, console)
+        filters = {
+            name: np.concatenate([s["models"][name]["series"]["filter_error"] for s in per_seed])
+            for name in models
+        }
+        fixes = {
+            name: np.concatenate([s["models"][name]["series"]["fix_error"] for s in per_seed])
+            for name in models
+        }
+        best_fix = min(float(np.median(e)) for e in fixes.values())
+        best_filter = min(float(np.median(e)) for e in filters.values())
+        rows = {
+            name: {
+                **pooled(per_seed, name, best_fix, best_filter),
+                "reacquisition": reacquisition_summary(per_seed, name),
+            }
+            for name in models
+        }
+        flights[recipe.name] = {"recipe": str(path), "seeds": seeds, "models": rows}
+        console.print(table(f"{recipe.name}: seeds {seeds}, {recipe.frames} frames", rows))
+        console.print(reacquisition_table(recipe.name, rows))
+        for name, row in rows.items():
+            family, dataset = name.split(".", 1)
+            baseline = rows.get(f"fixed-gaussian.{dataset}")
+            if family == "fixed-gaussian" or baseline is None:
+                continue
+            targets.append(stress_targets(recipe.name, name, row, baseline))
+    for target in targets:
+        verdict = "met " if all(target["met"].values()) else "MISS"
+        missed = [key for key, met in target["met"].items() if not met]
+        console.print(f"{verdict} {target['flight']}: {target['model']} {' '.join(missed)}")
+    results = {
+        "suite": "stress",
+        "command": "python benchmarks/flight.py --suite stress",
+        "filter": dataclasses.asdict(settings),
+        "machine": {**describe_machine(), "load_average": list(os.getloadavg())},
+        "flights": flights,
+        "targets": targets,
+    }
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    args.json.write_text(json.dumps(results, indent=2) + "\n")
+    console.print(f"wrote {args.json}")
+
+
+def stress_targets(flight: str, name: str, row: dict, baseline: dict) -> dict:
+    """The stress flight's targets for a learned model against its baseline."""
+    ours, theirs = row["reacquisition"], baseline["reacquisition"]
+    low, high = TARGETS["coverage_95"]
+    # Re-acquiring no later: never more stretches left unrecovered, and no slower on average.
+    later = ours["never_reacquired"] > theirs["never_reacquired"] or (
+        ours["frames_mean"] is not None
+        and theirs["frames_mean"] is not None
+        and ours["frames_mean"] > theirs["frames_mean"]
+    )
+    return {
+        "flight": flight,
+        "model": name,
+        "values": {
+            "filter_cep50": [row["filter"]["cep50"], baseline["filter"]["cep50"]],
+            "filter_p90": [row["filter"]["p90"], baseline["filter"]["p90"]],
+            "reacquisition_frames_mean": [ours["frames_mean"], theirs["frames_mean"]],
+            "never_reacquired": [ours["never_reacquired"], theirs["never_reacquired"]],
+            "lost_episodes": row["filter"]["lost_episodes"],
+            "coverage_95": row["filter"]["coverage_95"],
+        },
+        "met": {
+            "cep50": row["filter"]["cep50"] <= baseline["filter"]["cep50"],
+            "p90": row["filter"]["p90"] <= baseline["filter"]["p90"],
+            "reacquisition": not later,
+            "lost": row["filter"]["lost_episodes"] == 0,
+            "coverage": low <= row["filter"]["coverage_95"] <= high,
+        },
+    }
+
+
+def reacquisition_table(flight: str, rows: dict) -> Table:
+    out = Table(title=f"{flight}: textureless stretches and re-acquisition")
+    columns = ("model", "stretches", "frames to re-acquire (mean / max)", "never", "max drift",
+               "events", "window offset p99 / max")  # fmt: skip
+    for column in columns:
+        out.add_column(column, justify="left" if column == "model" else "right")
+    for name, row in rows.items():
+        r = row["reacquisition"]
+
+        def number(value, digits=1):
+            return "—" if value is None else f"{value:.{digits}f}"
+
+        out.add_row(
+            name,
+            str(r["stretches"]),
+            f"{number(r['frames_mean'])} / {number(r['frames_max'], 0)}",
+            str(r["never_reacquired"]),
+            number(r["drift_max"], 2),
+            str(r["events"]),
+            f"{r['window_offset_p99']:.1f} / {r['window_offset_max']:.1f}",
+        )
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--suite", choices=("benchmark", "stress"), default="benchmark")
+    parser.add_argument("--stress-seeds", type=int, default=3, help="seeds per stress flight")
+    parser.add_argument("--dataset", default="trn-synthetic",
+                        help="the dataset whose exported families fly the benchmark flight, "
+                        "against its fixed Gaussian + background")  # fmt: skip
     parser.add_argument("--recipe", type=Path, default=Path("flights/benchmark.toml"))
     parser.add_argument("--seeds", type=int, nargs="+", default=[7374, 7375, 7376])
     parser.add_argument("--frames", type=int, default=None, help="override the recipe's")
@@ -224,20 +395,26 @@ def main() -> None:
         type=Path,
         nargs="+",
         default=None,
-        help="export folders [every export/<family>.trn-synthetic there is]",
+        help="export folders [every export/<family>.<dataset> there is]",
     )
     parser.add_argument("--particles", type=int, default=1000)
     parser.add_argument("--estimator", action="append", default=[], help="also fix with: gtsam")
-    parser.add_argument("--json", type=Path, default=Path("benchmarks/results/flight.json"))
+    parser.add_argument("--json", type=Path, default=None, help="[benchmarks/results/"
+                        "flight.json, or flight_stress.json for the stress suite]")  # fmt: skip
     args = parser.parse_args()
     console = Console(width=180)
+    if args.suite == "stress":
+        args.json = args.json or Path("benchmarks/results/flight_stress.json")
+        stress(args, console)
+        return
+    args.json = args.json or Path("benchmarks/results/flight.json")
 
     recipe = load_flight_recipe(args.recipe)
     if args.frames is not None:
         recipe = dataclasses.replace(recipe, frames=args.frames)
     folders = args.models or [
         folder
-        for folder in (Path("export") / f"{family}.trn-synthetic" for family in FAMILIES)
+        for folder in (Path("export") / f"{family}.{args.dataset}" for family in FAMILIES)
         if folder.is_dir()
     ]
     models = {}
@@ -262,9 +439,10 @@ def main() -> None:
     )
     console.print(f"dead reckoning: CEP50 {dead_reckoning['cep50']:.2f} px")
 
-    learned = [name for name in rows if name != BASELINE]
+    baseline_name = f"fixed-gaussian.{args.dataset}"
+    learned = [name for name in rows if name != baseline_name]
     best = min(learned, key=lambda name: rows[name]["fix"]["cep50"])
-    baseline = rows[BASELINE]
+    baseline = rows[baseline_name]
     reductions = {
         name: {
             "fix_cep50": 1 - rows[name]["fix"]["cep50"] / baseline["fix"]["cep50"],
@@ -303,13 +481,13 @@ def main() -> None:
     low, high = TARGETS["coverage_95"]
     targets = [
         {
-            "target": f"fix CEP50 reduction of the best learned model ({best}) vs {BASELINE}",
+            "target": f"fix CEP50 reduction of the best learned model ({best}) vs {baseline_name}",
             "value": reductions[best]["fix_cep50"],
             "limit": TARGETS["fix_cep50_reduction"],
             "met": reductions[best]["fix_cep50"] >= TARGETS["fix_cep50_reduction"],
         },
         {
-            "target": f"filter CEP50 reduction of {best} vs {BASELINE}",
+            "target": f"filter CEP50 reduction of {best} vs {baseline_name}",
             "value": reductions[best]["filter_cep50"],
             "limit": TARGETS["filter_cep50_reduction"],
             "met": reductions[best]["filter_cep50"] >= TARGETS["filter_cep50_reduction"],

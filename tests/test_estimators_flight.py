@@ -12,6 +12,7 @@ import pytest
 from zoo.errors import InputError
 from zoo.estimators.flight import Flight, Observation
 from zoo.estimators.flight_recipe import FlightRecipe, load_flight_recipe
+from zoo.estimators.navigation import reacquisition, textureless_stretches
 from zoo.estimators.terrain_map import TerrainMap, crop, texture
 from zoo.trn import TERRAINS, SurfaceSimulator, TRNConfig, match_landmarks
 
@@ -140,6 +141,16 @@ def test_flight_matches_are_the_trn_surface_sources(flight, recipe):
     assert observation.match_class.dtype == np.int8 and observation.terrain.dtype == np.int8
 
 
+def test_every_condition_side_sees_the_same_matches(flight):
+    frame, predicted = 4, flight.truth[4] + np.array([6.5, -11.0])
+    small, large = flight.observe(frame, predicted), flight.observe(frame, predicted, 65)
+    assert small.conditions.shape[1:] == (41, 41) and large.conditions.shape[1:] == (65, 65)
+    np.testing.assert_array_equal(large.conditions[:, 12:53, 12:53], small.conditions)
+    np.testing.assert_array_equal(large.matches, small.matches)
+    np.testing.assert_array_equal(large.truth_residual, small.truth_residual)
+    np.testing.assert_array_equal(large.match_class, small.match_class)
+
+
 @pytest.mark.parametrize("error", [(0.0, 0.0), (2.7, -1.4), (9.0, 13.0), (25.0, -30.0)])
 def test_residual_at_the_truth_is_the_matchers(flight, error):
     frame = 7
@@ -255,6 +266,8 @@ def test_unknown_keys_are_refused(tmp_path, section, key):
         ),
         ("size = 1024", 'size = 1024\nimage = "a.npy"', r"\[map\] give either image or size"),
         ("seed = 9191\n", "", r"flight\.toml: missing key 'seed'"),
+        ("std = 1.5", "std = 20.0", r"\[start\] std = 20 px exceeds the matcher's 16 px"),
+        ("bias = 0.1", "bias = 17.0", r"\[odometry\] bias = 17 px a frame exceeds the"),
     ],
 )
 def test_bad_values_are_refused(tmp_path, old, new, message):
@@ -310,3 +323,15 @@ def test_a_frame_without_landmarks_in_view(recipe):
     observation = flight.observe(0, flight.truth[0])
     assert len(flight.landmarks) == 0 and observation.conditions.shape == (0, 41, 41)
     assert observation.residuals(flight.truth[:3]).shape == (3, 0, 2)
+
+
+def test_textureless_stretches_and_reacquisition():
+    inliers = np.array([9, 9, 1, 0, 0, 1, 8, 9, 0, 1, 9, 0, 0, 0])
+    stretches = textureless_stretches(inliers, min_inliers=2, min_frames=3)
+    # Frames 8-9 are too short a stretch; the last one lasts to the end.
+    assert stretches == [(2, 6), (11, 14)]
+    errors = np.array([0.1, 0.1, 0.5, 2.0, 4.0, 6.0, 3.0, 0.8, 0.4, 0.3, 0.2, 1.5, 2.5, 3.5])
+    events = reacquisition(errors, stretches, radius=1.0)
+    assert events[0] == {"start": 2, "stop": 6, "drift": 6.0, "frames": 1}
+    assert events[1]["frames"] is None and events[1]["drift"] == 3.5
+    assert reacquisition(errors, [(2, 7)], radius=1.0)[0]["frames"] == 0

@@ -62,12 +62,21 @@ def _fly(models, out, *extra):
 
 def test_fly_writes_results_and_figures(models, tmp_path, capsys):
     assert _fly(models, tmp_path / "out") == 0
-    assert "dead reckoning" in capsys.readouterr().out
+    captured = capsys.readouterr()
+    assert "dead reckoning" in captured.out
+    # Both were trained on surfaces of the default ±4 px offsets; the search radius is 16.
+    warned = [line for line in captured.err.splitlines() if line.startswith("warning: ")]
+    assert len(warned) == 2 and all("within ±4 px" in line for line in warned)
+    assert all("search radius is 16 px" in line for line in warned)
     results = json.loads((tmp_path / "out" / "flight.json").read_text())
     recipe = load_flight_recipe(TINY)
     assert results["frames"] == recipe.frames and len(results["models"]) == 2
     for model in results["models"].values():
         assert len(model["series"]["filter_error"]) == recipe.frames
+        assert len(model["series"]["window_offset"]) == recipe.frames
+        assert model["window_offset"]["max"] >= model["window_offset"]["median"] >= 0
+        assert isinstance(model["textureless"], list)
+        assert isinstance(model["reacquisitions"], list)
         assert model["filter"]["lost_episodes"] >= 0 and 0 <= model["filter"]["coverage_95"] <= 1
         assert model["time_ms"]["likelihood"]["median"] > 0
         assert model["landmarks_per_frame"] <= recipe.landmarks.per_frame
@@ -124,6 +133,10 @@ def test_a_seeded_flight_flies_bit_for_bit(models):
     np.testing.assert_array_equal(first.fix, second.fix)
     other = fly_model(flight, model, FilterSettings(particles=100, seed=4), search)
     assert not np.array_equal(first.filter_estimate, other.filter_estimate)
+    # The posterior of the lost-track hypothesis is a probability; tracking a tiny flight from
+    # a start within the windows, the filter never needs it.
+    assert ((first.lost_mass >= 0) & (first.lost_mass <= 1)).all()
+    assert first.lost_mass.max() < 0.5
 
 
 def _one_line_error(capsys):
@@ -153,7 +166,9 @@ def test_bad_input_gets_one_line_exit_2_and_keeps_earlier_results(
     # Models of other data: 8 x 8 image conditions, and K = 1 residuals.
     _, exported = exports(tmp_path_factory)
     assert _fly({"image": exported["gmm-image"].folder}, out) == 2
-    assert "takes 8×8 conditions, but the matches have 41×41 surfaces" in _one_line_error(capsys)
+    assert "takes 8×8 conditions, but landmark matches are surfaces re-centred on their peaks" in (
+        _one_line_error(capsys)
+    )
     assert _fly({"k1": exported["flow-k1"].folder}, out) == 2
     assert "K = 1 residuals" in _one_line_error(capsys)
 

@@ -50,9 +50,8 @@ def test_models_that_do_not_fit_are_refused(built):
     with pytest.raises(InputError, match="K = 1 residuals; landmark matches have K = 2"):
         LandmarkLikelihood(DensityModel.load(exported["flow-k1"].folder))
     likelihood = LandmarkLikelihood(DensityModel.load(exported["gmm-image"].folder))
-    likelihood.check((8, 8))
-    with pytest.raises(InputError, match="takes 8×8 conditions, but the matches have 41×41"):
-        likelihood.check((41, 41))
+    with pytest.raises(InputError, match="takes 8×8 conditions, but landmark matches are"):
+        likelihood.check_surfaces()
 
 
 class _Analytic:

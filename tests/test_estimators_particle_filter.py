@@ -109,6 +109,75 @@ def test_a_proposal_about_a_false_fix_gets_no_weight():
         pf.propose(np.zeros(3), np.eye(2), 0.1)
 
 
+def _far_share(density: float) -> tuple[np.ndarray, np.ndarray, float]:
+    rng = np.random.default_rng(7)
+    pf = ParticleFilter.from_gaussian(np.zeros(2), np.eye(2), 2000, rng)
+    lost = pf.propose(np.array([30.0, 0.0]), 0.01 * np.eye(2), 0.1, lost_density=density)
+    far = pf.particles[:, 0] > 20
+    return pf.particles, lost, float(pf.weights[far].sum())
+
+
+def test_the_lost_track_hypothesis_gives_a_far_fix_its_share():
+    particles, lost, share = _far_share(1e-6)
+    far = particles[:, 0] > 20
+    # Where the belief is nil, the whole prior density is the hypothesis's; within two sigma
+    # of the belief's peak (density at least e^-2 / 2 pi) almost none of it.
+    np.testing.assert_allclose(lost[far], 1.0, atol=1e-12)
+    near = np.hypot(*particles.T) < 2
+    assert near.sum() > 1000 and lost[near].max() < 1e-4
+    # The far particles' prior odds against the belief grow as the density (the belief's own
+    # tail particles take a little of it too).
+    _, _, doubled = _far_share(2e-6)
+    odds, doubled_odds = share / (1 - share), doubled / (1 - doubled)
+    assert 0 < share < 1e-5
+    np.testing.assert_allclose(doubled_odds / odds, 2.0, rtol=1e-3)
+    assert _far_share(0.0)[2] < 1e-100
+
+    pf = ParticleFilter.from_gaussian(np.zeros(2), np.eye(2), 100, np.random.default_rng(0))
+    with pytest.raises(ValueError, match=r"lost-track density must be finite and ≥ 0"):
+        pf.propose(np.zeros(2), np.eye(2), 0.1, lost_density=-1.0)
+    assert not pf.propose(np.zeros(2), np.eye(2), 0.0, lost_density=1e-6).any()
+
+
+def _fly_stretch(lost_probability: float, seed: int) -> np.ndarray:
+    r"""A filter's radial errors over a seeded 1-D-path flight: 0.1 px odometry noise, a
+    textureless stretch (frames 10 to 24) in which an unmodelled 0.5 px-a-frame bias drifts it
+    7.5 px while its belief stays within tenths, then sharp landmark fixes (0.05 px, with a 5%
+    background over the search square, as a TRN likelihood)."""
+    rng = np.random.default_rng(seed)
+    truth = np.stack([np.arange(40) * 20.0, np.zeros(40)], axis=1)
+    pf = ParticleFilter.from_gaussian(truth[0], 0.01 * np.eye(2), 500, rng)
+    area = 32.0**2
+    errors = []
+    for frame in range(40):
+        if frame > 0:
+            bias = 0.5 if 10 <= frame < 25 else 0.0
+            odometry = truth[frame] - truth[frame - 1] + bias + rng.normal(0, 0.1, 2)
+            pf.predict(odometry, 0.01 * np.eye(2))
+        if not 10 <= frame < 25:
+            measured = truth[frame] + rng.normal(0, 0.05, 2)
+
+            def log_likelihood(x, measured=measured):
+                d2 = ((x - measured) ** 2).sum(axis=1) / 0.05**2
+                sharp = np.log(0.95) - 0.5 * d2 - np.log(2 * np.pi * 0.05**2)
+                return 10 * np.logaddexp(sharp, np.log(0.05 / area))
+
+            pf.propose(measured, 0.01 * np.eye(2), 0.2, lost_probability / area)
+            pf.update(log_likelihood)
+        errors.append(float(np.hypot(*(pf.mean - truth[frame]))))
+    return np.array(errors)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_a_seeded_flight_reacquires_after_a_textureless_stretch(seed):
+    with_hypothesis = _fly_stretch(1e-3, seed)
+    without = _fly_stretch(0.0, seed)
+    assert with_hypothesis[24] > 5 and without[24] > 5  # drifted over the stretch
+    assert with_hypothesis[25] < 0.2 and with_hypothesis[25:].max() < 0.2
+    # Without it the fix lies where the belief gives no weight: the filter stays lost.
+    assert without[25:].min() > 3
+
+
 @pytest.mark.parametrize("seed", range(5))
 def test_systematic_resample_keeps_expected_counts(seed):
     rng = np.random.default_rng(seed)

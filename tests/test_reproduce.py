@@ -184,3 +184,32 @@ def test_an_ensemble_cell_trains_its_seeds_then_combines_them(tmp_path, monkeypa
     (folder / "config.json").write_text(json.dumps(other))
     with pytest.raises(InputError, match="holds another ensemble than cell"):
         _train(task)
+
+
+def test_a_table_keeps_the_columns_its_root_holds_no_cell_of(tmp_path):
+    from zoo.reproduce.run import _keep_earlier_columns
+
+    table = TABLES["table2"]
+    earlier = {
+        "table": "table2",
+        "quick": False,
+        "command": "zoo reproduce table2",
+        "machine": {"cpu": "the earlier CPU"},
+        "columns": {"trn-synthetic": {"rows": ["earlier"]}, "trn-loop": {"rows": ["stale"]}},
+    }
+    path = tmp_path / "table2.json"
+    path.write_text(json.dumps(earlier))
+    result = {"columns": {"trn-loop": {"rows": ["new"]}}}
+    _keep_earlier_columns(result, path, table)
+    # In the table's column order; a column run now replaces the earlier one whole.
+    assert list(result["columns"]) == ["trn-synthetic", "trn-loop"]
+    assert result["columns"]["trn-loop"] == {"rows": ["new"]}
+    kept = result["columns"]["trn-synthetic"]
+    assert kept["rows"] == ["earlier"] and kept["written_by"]["command"] == "zoo reproduce table2"
+    # A quick table, or none, keeps nothing.
+    path.write_text(json.dumps({**earlier, "quick": True}))
+    result = {"columns": {"trn-loop": {"rows": ["new"]}}}
+    _keep_earlier_columns(result, path, table)
+    assert list(result["columns"]) == ["trn-loop"]
+    _keep_earlier_columns(result, tmp_path / "none.json", table)
+    assert list(result["columns"]) == ["trn-loop"]

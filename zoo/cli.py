@@ -7,8 +7,9 @@ Exit codes: 0 success, 2 bad input (a recipe, a file, a path, an option), 1 a fa
 __all__ = ["app", "main", "run"]
 
 import sys
+import warnings
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 from rich.console import Console
@@ -402,11 +403,17 @@ def quickstart(
     console.print(f"wrote {exported.folder} and its bench.json")
 
 
+def _warning_line(message: Warning | str, *_: Any, **__: Any) -> None:
+    r"""Shows a warning as one line, as errors are."""
+    print(f"warning: {message}", file=sys.stderr)
+
+
 def run(argv: list[str]) -> int:
     r"""Runs the command line on ``argv`` and returns the exit code; errors are one line, and
     SIGINT or SIGTERM ends a command with one line and exit code 130 or 143."""
     try:
-        with stop_on_signals():
+        with stop_on_signals(), warnings.catch_warnings():
+            warnings.showwarning = _warning_line
             app(argv, prog_name="zoo")
     except SystemExit as stop:  # how the parser reports success, --help and usage errors
         return stop.code if isinstance(stop.code, int) else int(stop.code is not None)

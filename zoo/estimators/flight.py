@@ -28,6 +28,7 @@ coincide see identical observations).
 
 __all__ = ["Flight", "Observation"]
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -186,7 +187,9 @@ class Flight:
             np.random.SeedSequence(stream.entropy, spawn_key=key, pool_size=stream.pool_size)
         )
 
-    def observe(self, frame: int, predicted: np.ndarray) -> Observation:
+    def observe(
+        self, frame: int, predicted: np.ndarray, condition_size: int | None = None
+    ) -> Observation:
         r"""Matches the landmarks in view at a frame, in windows about their predicted places.
 
         The landmarks in view are those whose search window lies wholly in the camera image at
@@ -199,9 +202,15 @@ class Flight:
         landmark is outside the template's reach or near the edge, and the match is false.
         Scene pixels beyond the map's border repeat it.
 
+        The side of the re-centred conditions is the model's, not the flight's: the crop
+        about the peak draws nothing, so the matches, residuals and classes are the same
+        whatever the side, and models of other condition sizes fly the same matches.
+
         Arguments:
             frame: The frame index in :math:`[0, F)`.
             predicted: The estimator's predicted camera position :math:`\hat p` :math:`(2,)`.
+            condition_size: The odd side of the conditions; by default the matcher's
+                (``config.condition_size``).
 
         Returns:
             The frame's matches.
@@ -216,6 +225,8 @@ class Flight:
         if predicted.shape != (2,) or not np.isfinite(predicted).all():
             raise ValueError(f"predicted must be two finite numbers, got {predicted!r}")
         config, camera = self.config, self.recipe.camera
+        if condition_size is not None and condition_size != config.condition_size:
+            config = dataclasses.replace(config, bound=condition_size / 2)
         T, W, P = config.template_size, config.window_size, config.patch_size
         rng = self.frame_rng(frame)
         truth = self.truth[frame]

@@ -272,6 +272,21 @@ class FlightRecipe:
             _whole(self.frames) and self.frames >= 1,
             f"frames must be an integer of at least 1, got {self.frames!r}",
         )
+        # A start or a step of drift beyond the search radius puts every search window where
+        # the landmark is not: no match can be right, and the flight measures nothing.
+        radius = self.camera.matcher.surface_size // 2
+        _check(
+            self.start.std <= radius,
+            f"[start] std = {self.start.std:g} px exceeds the matcher's {radius} px search "
+            "radius: the windows would miss the landmarks from the first frame",
+        )
+        for key in ("noise", "bias"):
+            value = getattr(self.odometry, key)
+            _check(
+                value <= radius,
+                f"[odometry] {key} = {value:g} px a frame exceeds the matcher's {radius} px "
+                "search radius: one frame's drift would take the windows off the landmarks",
+            )
         least = self.min_map_size
         _check(
             self.map.image is not None or self.map.size >= least,

@@ -25,6 +25,7 @@ __all__ = [
 ]
 
 import time
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -39,13 +40,29 @@ from zoo.estimators.fix import FixSearch, frame_fix
 from zoo.estimators.flight import Flight, Observation
 from zoo.estimators.flight_recipe import FlightRecipe, load_flight_recipe
 from zoo.estimators.likelihood import FrameLikelihood, LandmarkLikelihood
-from zoo.estimators.navigation import consistency, error_summary, lost_episodes, radial_errors
+from zoo.estimators.navigation import (
+    consistency,
+    error_summary,
+    lost_episodes,
+    radial_errors,
+    reacquisition,
+    textureless_stretches,
+)
 from zoo.estimators.particle_filter import ParticleFilter
 from zoo.files import write_json
 from zoo.machine import describe_machine
 from zoo.runtime import DensityModel
 
-FLIGHT_FORMAT = "aleatoric-zoo/flight/1"
+FLIGHT_FORMAT = "aleatoric-zoo/flight/2"
+
+TEXTURE_INLIERS = 2
+r"""The fewest inlier matches of a frame that sees texture enough to fix the position."""
+
+STRETCH_FRAMES = 3
+r"""The fewest consecutive frames short of texture that make a textureless stretch."""
+
+REACQUIRED_PX = 1.0
+r"""The filter error within which a filter has re-acquired after a textureless stretch."""
 
 
 @dataclass(frozen=True)
@@ -63,6 +80,11 @@ class FilterSettings:
             from the prior (:meth:`~zoo.estimators.ParticleFilter.propose`); 0 for a plain
             bootstrap filter.
         proposal_std: The standard deviation per axis of those draws, in pixels.
+        lost_probability: The prior probability :math:`\rho` a frame gives the hypothesis
+            that the filter has lost track and the camera is anywhere in the fix's search
+            square: the lost-track density of :meth:`~zoo.estimators.ParticleFilter.propose`
+            is :math:`\rho / (2r)^2` for the search radius :math:`r`, so the filter re-acquires
+            from a fix its belief rules out; 0 turns it off.
         seed: Seed of the filter's own randomness (initial particles, process noise,
             resampling).
     """
@@ -73,6 +95,7 @@ class FilterSettings:
     stages: int = 1
     proposal_fraction: float = 0.2
     proposal_std: float = 0.1
+    lost_probability: float = 1e-3
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -82,17 +105,24 @@ class FilterSettings:
             )
         if not 0 <= self.proposal_fraction < 1 or not self.proposal_std > 0:
             raise InputError("the proposal fraction must be in [0, 1) and its std positive")
+        if not 0 <= self.lost_probability < 1:
+            raise InputError(
+                f"the lost-track probability must be in [0, 1), got {self.lost_probability}"
+            )
 
 
 @dataclass
 class FlightRun:
-    r"""One estimator's flight: per frame the filter's estimate and covariance, the fix, the
+    r"""One estimator's flight: per frame the filter's prediction (where it placed the search
+    windows), its estimate and covariance, the fix, the
     landmarks matched and how many of them were not inliers, the times in milliseconds of
     encoding the surfaces, of the likelihood calls, of the filter's update (prediction,
-    proposal and update) and of the fix, and whether the filter resampled; and by name the
-    positions and milliseconds of the other per-frame fixes flown. A frame without landmarks
-    keeps the prediction as every estimate."""
+    proposal and update) and of the fix, whether the filter resampled, and the posterior
+    probability that it had lost track (:attr:`FilterSettings.lost_probability`; above 1/2, the
+    frame re-acquired from its fix); and by name the positions and milliseconds of the other
+    per-frame fixes flown. A frame without landmarks keeps the prediction as every estimate."""
 
+    prediction: np.ndarray
     filter_estimate: np.ndarray
     filter_covariance: np.ndarray
     fix: np.ndarray
@@ -103,6 +133,7 @@ class FlightRun:
     update_ms: np.ndarray
     fix_ms: np.ndarray
     resampled: np.ndarray
+    lost_mass: np.ndarray
     other_fixes: dict[str, np.ndarray] = field(default_factory=dict)
     other_fix_ms: dict[str, np.ndarray] = field(default_factory=dict)
 
@@ -145,16 +176,32 @@ def frame_fixers(model: DensityModel, names: Sequence[str]) -> dict[str, FrameFi
 
 
 class _Timed:
-    r"""A frame's likelihood as the filter calls it, with the seconds spent in it."""
+    r"""A frame's likelihood as the filter calls it, with the seconds spent in it and its
+    values at the particles of the first call, which the update reweights before any
+    resample."""
 
     def __init__(self, likelihood: FrameLikelihood) -> None:
         self.likelihood, self.seconds = likelihood, 0.0
+        self.first: np.ndarray | None = None
 
     def __call__(self, particles: np.ndarray) -> np.ndarray:
         started = time.perf_counter()
         values = self.likelihood(particles)
         self.seconds += time.perf_counter() - started
+        if self.first is None:
+            self.first = values
         return values
+
+
+def _lost_mass(log_weights: np.ndarray, log_likelihood: np.ndarray, lost: np.ndarray) -> float:
+    r"""The posterior probability of the lost-track hypothesis: the particles' shares of it,
+    weighted by their posterior weights."""
+    posterior = log_weights + log_likelihood
+    finite = np.isfinite(posterior)
+    if not finite.any():
+        return 0.0
+    weights = np.exp(posterior - posterior[finite].max())
+    return float(weights @ lost / weights.sum())
 
 
 def _process_covariance(flight: Flight) -> np.ndarray:
@@ -188,6 +235,7 @@ def fly_model(
         InputError: An estimator that does not exist or does not suit the model.
     """
     likelihood = LandmarkLikelihood(model)
+    likelihood.check_surfaces()
     fixers = frame_fixers(model, estimators)
     rng = np.random.default_rng(settings.seed)
     start_covariance = np.eye(2) * flight.start_std**2
@@ -202,8 +250,10 @@ def fly_model(
     )
     process = _process_covariance(flight)
     proposal = np.eye(2) * settings.proposal_std**2
+    lost_density = settings.lost_probability / (2 * search.radius) ** 2
     frames = len(flight.truth)
     run = FlightRun(
+        prediction=np.zeros((frames, 2)),
         filter_estimate=np.zeros((frames, 2)),
         filter_covariance=np.zeros((frames, 2, 2)),
         fix=np.zeros((frames, 2)),
@@ -214,6 +264,7 @@ def fly_model(
         update_ms=np.zeros(frames),
         fix_ms=np.zeros(frames),
         resampled=np.zeros(frames, dtype=bool),
+        lost_mass=np.zeros(frames),
         other_fixes={name: np.zeros((frames, 2)) for name in fixers},
         other_fix_ms={name: np.zeros(frames) for name in fixers},
     )
@@ -224,7 +275,8 @@ def fly_model(
         predicted = pf.mean
         predicting = time.perf_counter() - started
         # Simulating the camera's view is the world's time, not the estimator's.
-        observation = flight.observe(frame, predicted)
+        observation = flight.observe(frame, predicted, likelihood.condition_size)
+        run.prediction[frame] = predicted
         run.filter_estimate[frame], run.fix[frame] = predicted, predicted
         for name in fixers:
             run.other_fixes[name][frame] = predicted
@@ -238,11 +290,14 @@ def fly_model(
             encoded = time.perf_counter()
             fix = frame_fix(frame_likelihood, predicted, search)
             fixed = time.perf_counter()
+            lost = np.zeros(pf.n)
             if settings.proposal_fraction > 0 and np.isfinite(fix.log_likelihood):
-                pf.propose(fix.position, proposal, settings.proposal_fraction)
+                lost = pf.propose(fix.position, proposal, settings.proposal_fraction, lost_density)
+            log_weights = pf.log_weights
             timed = _Timed(frame_likelihood)
             run.resampled[frame] = pf.update(timed).resampled
             finished = time.perf_counter()
+            run.lost_mass[frame] = _lost_mass(log_weights, timed.first, lost)
             run.encode_ms[frame] = (encoded - started) * 1e3
             run.fix_ms[frame] = (fixed - encoded) * 1e3
             run.update_ms[frame] = (predicting + finished - fixed) * 1e3
@@ -270,7 +325,13 @@ def summarise(
     grid fix, and dead reckoning's errors, with the per-frame series.
 
     Lost track means a filter error beyond the search radius: the truth then lies outside
-    every search window, and no match can be right.
+    every search window, and no match can be right. The prediction's offsets from the truth
+    are the true offsets of every search window the loop placed. After each textureless
+    stretch (at least :data:`STRETCH_FRAMES` frames of fewer than :data:`TEXTURE_INLIERS`
+    inlier matches) the filter has re-acquired at the first frame within
+    :data:`REACQUIRED_PX` of the truth (:func:`~zoo.estimators.navigation.reacquisition`); a
+    re-acquisition event is a frame whose update gave the lost-track hypothesis more than half
+    the posterior (:attr:`FilterSettings.lost_probability`).
     """
     truth = flight.truth
     dead_reckoning = radial_errors(flight.dead_reckoning, truth)
@@ -284,6 +345,11 @@ def summarise(
     models: dict[str, Any] = {}
     for name, run in runs.items():
         fix, filtered = errors[name]
+        offsets = np.abs(run.prediction - truth).max(axis=1)
+        stretches = textureless_stretches(
+            run.landmarks - run.non_inliers, TEXTURE_INLIERS, STRETCH_FRAMES
+        )
+        events = np.flatnonzero(run.lost_mass > 0.5)
         models[name] = {
             "fix": error_summary(fix, best_fix),
             "filter": {
@@ -293,6 +359,22 @@ def summarise(
                 **consistency(run.filter_estimate, run.filter_covariance, truth),
                 "resampled_frames": int(run.resampled.sum()),
             },
+            "window_offset": {
+                "median": float(np.median(offsets)),
+                "p99": float(np.percentile(offsets, 99)),
+                "max": float(offsets.max()),
+                "beyond_search_radius": int((offsets > radius).sum()),
+            },
+            "textureless": reacquisition(filtered, stretches, REACQUIRED_PX),
+            "reacquisitions": [
+                {
+                    "frame": int(frame),
+                    "lost_mass": float(run.lost_mass[frame]),
+                    "predicted_error": float(np.hypot(*(run.prediction[frame] - truth[frame]))),
+                    "filter_error": float(filtered[frame]),
+                }
+                for frame in events
+            ],
             "time_ms": {
                 "encode": _times(run.encode_ms),
                 "likelihood": _times(run.likelihood_ms),
@@ -315,6 +397,8 @@ def summarise(
                 "fix_error": fix.round(4).tolist(),
                 "filter_error": filtered.round(4).tolist(),
                 "filter_estimate": run.filter_estimate.round(3).tolist(),
+                "window_offset": offsets.round(4).tolist(),
+                "inliers": (run.landmarks - run.non_inliers).tolist(),
             },
         }
     return {
@@ -337,22 +421,45 @@ def summarise(
     }
 
 
-def _load_models(
-    folders: Sequence[Path], condition_shape: tuple[int, ...], estimators: Sequence[str]
-) -> dict[str, DensityModel]:
-    r"""The models by name (their model ids), each checked against the flight's surfaces and
-    the other per-frame fixes."""
+def _load_models(folders: Sequence[Path], estimators: Sequence[str]) -> dict[str, DensityModel]:
+    r"""The models by name (their model ids), each checked to take re-centred surfaces and to
+    suit the other per-frame fixes."""
     if not folders:
         raise InputError("give at least one --model export folder")
     models: dict[str, DensityModel] = {}
     for folder in folders:
         model = DensityModel.load(folder)
-        LandmarkLikelihood(model).check(condition_shape)
+        LandmarkLikelihood(model).check_surfaces()
         frame_fixers(model, estimators)
         if model.model_id in models:
             raise InputError(f"two --model folders hold {model.model_id}; give each once")
         models[model.model_id] = model
     return models
+
+
+def training_offset(model: DensityModel) -> float | None:
+    r"""The largest true offset from the window centre, per axis in pixels, of the surfaces a
+    model was trained on, from its export's manifest; ``None`` where it records none (an
+    export of a dataset that is not of TRN surfaces, or from before it was recorded)."""
+    geometry = model.manifest.get("dataset", {}).get("geometry") or {}
+    offset = geometry.get("max_offset")
+    return float(offset) if offset is not None else None
+
+
+def offset_warnings(models: dict[str, DensityModel], radius: float) -> list[str]:
+    r"""A line per model whose training offsets fall short of the flight's search radius: in
+    the loop its windows may be placed that far from the truth, where the model has seen no
+    surface."""
+    lines = []
+    for name, model in models.items():
+        offset = training_offset(model)
+        if offset is not None and offset < radius:
+            lines.append(
+                f"{name} was trained on true offsets within ±{offset:g} px of the window "
+                f"centre, but the flight's search radius is {radius:g} px: where the filter "
+                "drifts beyond its training offsets, its density is an extrapolation"
+            )
+    return lines
 
 
 def fly(
@@ -368,7 +475,9 @@ def fly(
 
     Arguments:
         recipe: A flight recipe (``flights/*.toml``).
-        models: Export folders of :math:`K = 2` densities of the flight's surfaces.
+        models: Export folders of :math:`K = 2` densities of re-centred similarity surfaces,
+            each flown with the matches' surfaces cropped to its own condition side. One
+            trained on smaller offsets than the search radius gets a warning.
         out: The folder for ``flight.json``, ``tracks.png``, ``errors.png`` and ``cdf.png``;
             defaults to ``runs/fly.<flight name>``. Files there are replaced only once the
             whole flight has flown.
@@ -383,14 +492,16 @@ def fly(
     Raises:
         InputError: A bad recipe, a map image that cannot be used, an export folder that
             cannot be loaded or fails its checksum, a model whose ``K`` or condition shape
-            does not match the flight's surfaces, or an estimator that does not exist, is not
+            is not that of re-centred surfaces, or an estimator that does not exist, is not
             installed or does not suit a model.
     """
     settings = FilterSettings() if settings is None else settings
     flight_recipe = load_flight_recipe(Path(recipe))
     matcher = flight_recipe.camera.matcher
-    loaded = _load_models(models, (matcher.condition_size,) * 2, estimators)
+    loaded = _load_models(models, estimators)
     search = FixSearch.for_matcher(matcher) if search is None else search
+    for line in offset_warnings(loaded, search.radius):
+        warnings.warn(line, stacklevel=2)
     out = Path("runs") / f"fly.{flight_recipe.name}" if out is None else Path(out)
     with claim(out, "zoo fly"):
         return _fly(flight_recipe, loaded, settings, search, out, estimators, progress)

@@ -64,18 +64,25 @@ class LandmarkLikelihood:
         require_encoded(model)
         self.model = model
 
-    def check(self, condition_shape: tuple[int, ...]) -> None:
-        r"""Checks that the model takes surfaces of ``condition_shape``.
+    @property
+    def condition_size(self) -> int:
+        r"""The side :math:`C` of the re-centred surfaces the model takes: the flight crops its
+        matches' surfaces to it (:meth:`zoo.estimators.Flight.observe`)."""
+        return self.model.condition_shape[0]
+
+    def check_surfaces(self) -> None:
+        r"""Checks that the model takes similarity surfaces re-centred on their peaks: square
+        conditions of an odd side, whose centre pixel is the peak.
 
         Raises:
             InputError: It takes conditions of another shape.
         """
-        if tuple(condition_shape) != self.model.condition_shape:
-            want = "×".join(map(str, self.model.condition_shape))
-            got = "×".join(map(str, condition_shape))
+        shape = self.model.condition_shape
+        if len(shape) != 2 or shape[0] != shape[1] or shape[0] % 2 == 0 or shape[0] < 3:
             raise InputError(
-                f"{self.model.model_id} takes {want} conditions, but the matches have {got} "
-                "surfaces"
+                f"{self.model.model_id} takes {'×'.join(map(str, shape))} conditions, but "
+                "landmark matches are surfaces re-centred on their peaks: square, of an odd "
+                "side of at least 3"
             )
 
     @staticmethod

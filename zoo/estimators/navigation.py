@@ -5,7 +5,15 @@ References:
     | 2001), Section 5.4: the normalised estimation error squared and its chi-square test
 """
 
-__all__ = ["CHI2_95", "consistency", "error_summary", "lost_episodes", "radial_errors"]
+__all__ = [
+    "CHI2_95",
+    "consistency",
+    "error_summary",
+    "lost_episodes",
+    "radial_errors",
+    "reacquisition",
+    "textureless_stretches",
+]
 
 from typing import Any
 
@@ -72,3 +80,57 @@ def consistency(estimate: np.ndarray, covariance: np.ndarray, truth: np.ndarray)
         "nees_median": float(np.median(nees)),
         "coverage_95": float(np.mean(nees <= CHI2_95)),
     }
+
+
+def textureless_stretches(
+    inliers: np.ndarray, min_inliers: int = 2, min_frames: int = 3
+) -> list[tuple[int, int]]:
+    r"""The stretches of frames that saw too little texture to fix the position: runs of at
+    least ``min_frames`` consecutive frames with fewer than ``min_inliers`` inlier matches.
+
+    Arguments:
+        inliers: Inlier matches per frame :math:`(F,)`.
+        min_inliers: The fewest inliers of a frame with texture.
+        min_frames: The shortest run that counts as a stretch.
+
+    Returns:
+        ``(start, stop)`` per stretch: its first frame and the first frame after it (``F``
+        for a stretch that lasts to the end).
+    """
+    poor = np.concatenate([[False], np.asarray(inliers) < min_inliers, [False]])
+    edges = np.flatnonzero(poor[1:] != poor[:-1])
+    return [
+        (int(start), int(stop))
+        for start, stop in zip(edges[::2], edges[1::2], strict=True)
+        if stop - start >= min_frames
+    ]
+
+
+def reacquisition(
+    errors: np.ndarray, stretches: list[tuple[int, int]], radius: float = 1.0
+) -> list[dict[str, Any]]:
+    r"""How long a filter takes to re-acquire after each textureless stretch.
+
+    Arguments:
+        errors: The filter's radial errors per frame :math:`(F,)`, in pixels.
+        stretches: ``(start, stop)`` per stretch, from :func:`textureless_stretches`.
+        radius: The error within which the filter has re-acquired, in pixels.
+
+    Returns:
+        Per stretch: ``start``, ``stop``, the largest error during it (``drift``, pixels) and
+        ``frames``, the frames from ``stop`` until the first frame within ``radius`` (0 if
+        ``stop`` is one), ``None`` if none is before the flight ends.
+    """
+    errors = np.asarray(errors, dtype=np.float64)
+    events = []
+    for start, stop in stretches:
+        within = np.flatnonzero(errors[stop:] <= radius)
+        events.append(
+            {
+                "start": start,
+                "stop": stop,
+                "drift": float(errors[start : stop + 1].max()),
+                "frames": int(within[0]) if within.size else None,
+            }
+        )
+    return events

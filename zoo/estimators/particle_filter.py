@@ -301,17 +301,33 @@ class ParticleFilter:
         noise = self.rng.standard_normal(self.particles.shape) @ factor.T
         self.particles = self.particles + delta + noise
 
-    def propose(self, mean: np.ndarray, covariance: np.ndarray, fraction: float) -> None:
+    def propose(
+        self,
+        mean: np.ndarray,
+        covariance: np.ndarray,
+        fraction: float,
+        lost_density: float = 0.0,
+    ) -> np.ndarray:
         r"""Draws a fraction of the particles from :math:`g = \mathcal{N}(m, S)` instead of the
         prior, such as about a per-frame fix, so that a likelihood far sharper than the prior's
         spread still finds particles on its peak.
 
         :math:`(1 - \phi) N` particles are resampled from the prior and :math:`\phi N` drawn
         from :math:`g`; together they are draws from the defensive mixture
-        :math:`q = (1 - \phi) p + \phi g`, and each is weighted by :math:`\hat p(x) / q(x)`,
+        :math:`q = (1 - \phi) p + \phi g`, and each is weighted by :math:`\pi(x) / q(x)`,
         with the prior :math:`p` approximated by the Gaussian :math:`\hat p` of the weighted
-        particles. The update that follows then targets :math:`\hat p(x) p(z \mid x)`: a
+        particles. The update that follows then targets :math:`\pi(x) p(z \mid x)`: a
         proposal centred on a false fix gets particles the prior gives no weight.
+
+        A filter can lose track: after a stretch without texture its estimate may have
+        drifted pixels from the truth while its covariance says tenths. With a lost-track
+        density :math:`u > 0` the prior is :math:`\pi(x) = \hat p(x) + u`, the filter's
+        belief plus a hypothesis, of prior probability :math:`\rho`, that the position is
+        anywhere in an area :math:`A` about the prediction, :math:`u = \rho / A` (where
+        :math:`\rho \ll 1` its share of :math:`\hat p` is left out). The update then moves the
+        filter to a fix far from its belief when the fix explains the frame by more than
+        :math:`\log(1 / u)` nats beyond what the belief does (Thrun et al.'s mixture proposal
+        with a uniform alternative); with :math:`u = 0`, :math:`\pi = \hat p`.
 
         References:
             | Robust Monte Carlo localization for mobile robots (Thrun et al., 2001)
@@ -322,31 +338,42 @@ class ParticleFilter:
             mean: The proposal's mean :math:`m`, :math:`(D,)`.
             covariance: Its covariance :math:`S`, :math:`(D, D)`, positive definite.
             fraction: The fraction :math:`\phi \in [0, 1)` of particles drawn from it.
+            lost_density: The lost-track density :math:`u \geq 0` where the proposal is.
+
+        Returns:
+            Each particle's share of its prior density that is the lost-track hypothesis's,
+            :math:`u / \pi(x)` :math:`(N,)`: weighted by the posterior, the probability that
+            the filter had lost track. Zeros where nothing was drawn or :math:`u = 0`.
 
         Raises:
-            ValueError: A shape is wrong, :math:`S` is not a covariance or :math:`\phi` is
-                outside :math:`[0, 1)`.
+            ValueError: A shape is wrong, :math:`S` is not a covariance, :math:`\phi` is
+                outside :math:`[0, 1)` or :math:`u` is negative or not finite.
         """
         if not 0.0 <= fraction < 1.0:
             raise ValueError(f"the proposal fraction must be in [0, 1), not {fraction}")
+        if not (np.isfinite(lost_density) and lost_density >= 0.0):
+            raise ValueError(f"the lost-track density must be finite and ≥ 0, not {lost_density}")
         mean = np.asarray(mean, dtype=np.float64)
         if mean.shape != (self.dim,) or not np.isfinite(mean).all():
             raise ValueError(f"the proposal mean must be finite of shape ({self.dim},)")
         factor = _factor(covariance, self.dim)
         drawn = round(fraction * self.n)
         if drawn == 0:
-            return
+            return np.zeros(self.n)
         prior_mean, prior_covariance = self.mean, self.covariance
         indices = systematic_resample(self.weights, self.rng)
         kept = self.particles[indices[self.rng.permutation(self.n)[: self.n - drawn]]]
         fresh = mean + self.rng.standard_normal((drawn, self.dim)) @ factor.T
         self.particles = np.concatenate([kept, fresh])
-        prior = _gaussian_log_pdf(self.particles, prior_mean, prior_covariance)
+        belief = _gaussian_log_pdf(self.particles, prior_mean, prior_covariance)
+        lost = np.log(lost_density) if lost_density > 0 else -np.inf
+        prior = np.logaddexp(belief, lost)
         proposal = np.logaddexp(
-            np.log1p(-fraction) + prior,
+            np.log1p(-fraction) + belief,
             np.log(fraction) + _gaussian_log_pdf(self.particles, mean, factor @ factor.T),
         )
         self.log_weights = normalise_log_weights(prior - proposal)
+        return np.exp(lost - prior)
 
     def update(self, log_likelihood: Callable[[np.ndarray], np.ndarray]) -> UpdateReport:
         r"""Reweights the particles by a measurement's likelihood, resampling if needed.

@@ -42,6 +42,17 @@ def _tensor(tensor: TensorSpec) -> dict[str, Any]:
     return {"name": tensor.name, "shape": list(tensor.shape), "dtype": "float32"}
 
 
+def _geometry(dataset: dict[str, Any]) -> dict[str, Any]:
+    r"""The matching geometry of a TRN dataset (its manifest's ``geometry``: window, template,
+    largest true offset), which a flight checks its search radius against; empty for other
+    datasets, or where the dataset's folder is gone."""
+    path = Path(dataset.get("folder", "")) / "manifest.json"
+    if not dataset.get("folder") or not path.is_file():
+        return {}
+    geometry = json.loads(path.read_text()).get("geometry")
+    return {"geometry": geometry} if geometry else {}
+
+
 def model_entry(
     model: DensityModel, config: dict[str, Any], run: Path, model_sha256: str, opset: int
 ) -> dict[str, Any]:
@@ -57,9 +68,12 @@ def model_entry(
         "support": "bounds" if model.bounded else "real",
         "hyperparameters": model.hyperparameters(),
         "dataset": {
-            key: dataset[key]
-            for key in ("identifier", "recipe_hash", "manifest_sha256")
-            if key in dataset
+            **{
+                key: dataset[key]
+                for key in ("identifier", "recipe_hash", "manifest_sha256")
+                if key in dataset
+            },
+            **_geometry(dataset),
         },
         "run": {"folder": str(Path(run).resolve()), "model_sha256": model_sha256},
         "opset": opset,

@@ -390,6 +390,29 @@ _TRN = (
     ),
 )
 
+# Table II's second column, the closed loop's regime (datasets/trn-loop.toml): true offsets over
+# the whole search range, 65 x 65 conditions. Its pixels cost the encoder 2.5 times those of
+# trn-synthetic's, so the gmm runs 24 epochs where trn-synthetic's runs 40; the flow runs the
+# 12 of its trn-synthetic cell.
+_LOOP = (
+    Cell(
+        "trn-loop",
+        "fixed-gaussian",
+        "fixed-gaussian",
+        hyperparameters={"background": True},
+        note="fixed Gaussian + background, as TRN systems use",
+    ),
+    Cell(
+        "trn-loop",
+        "gmm",
+        "gmm",
+        {"max_epochs": 24},
+        {"width": 128, "depth": 3, "components": 8, "background": True},
+        note="8 components and a background",
+    ),
+    Cell("trn-loop", "flow", "flow", {"max_epochs": 12}, {"width": 128, "depth": 3}),
+)
+
 TABLES: dict[str, Table] = {
     "table1": Table(
         "table1",
@@ -400,8 +423,8 @@ TABLES: dict[str, Table] = {
     "table2": Table(
         "table2",
         "Evaluation results for TRN experiments",
-        ("trn-synthetic",),
-        _TRN,
+        ("trn-synthetic", "trn-loop"),
+        _TRN + _LOOP,
         # The paper's Fig. 7: pixel bins, whose probabilities span five orders of magnitude.
         {"calibration_bins": 41, "calibration_rows": 2000, "samples": 20000},
     ),

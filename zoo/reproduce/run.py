@@ -10,6 +10,7 @@ __all__ = [
 ]
 
 import dataclasses
+import json
 import multiprocessing
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -105,7 +106,8 @@ def reproduce(
     at a time on one thread each, the longest first. A cell whose folder records the same
     settings, recipe hash and code version is not run again, and an interrupted training
     resumes, so a rerun continues where a run stopped. The table covers every cell of the
-    table that has a record, selected now or before.
+    table that has a record, selected now or before, and keeps the columns of the table
+    already in ``results`` of which ``root`` holds no cell (run on another machine).
 
     Arguments:
         name: ``table1`` or ``table2``.
@@ -171,6 +173,8 @@ def reproduce(
             records.setdefault(task.cell.column, []).append(record)
             folders.setdefault(task.cell.column, {})[task.cell.name] = task.folder
     result = table_json(table, records, folders)
+    json_path, markdown_path = results / f"{name}.json", results / f"{name}.md"
+    _keep_earlier_columns(result, json_path, table)
     machine = describe_machine()
     result.update(
         machine=machine,
@@ -180,11 +184,33 @@ def reproduce(
         wall_seconds=time.perf_counter() - start,
     )
     results.mkdir(parents=True, exist_ok=True)
-    json_path, markdown_path = results / f"{name}.json", results / f"{name}.md"
     write_json(json_path, result)
     figures = _calibration_figures(result, results)
     markdown_path.write_text(table_markdown(result, command, machine, figures))
     return ReproduceResult(json_path, markdown_path, result)
+
+
+def _keep_earlier_columns(result: dict[str, Any], path: Path, table: Table) -> None:
+    r"""Keeps the columns of the table already written at ``path`` of which this root holds no
+    cell, each with the command and machine that wrote it, so that a column run elsewhere (or
+    before) stays in the table; a column with a cell here is this root's alone."""
+    if not path.is_file():
+        return
+    earlier = json.loads(path.read_text())
+    if earlier.get("quick") or earlier.get("table") != table.name:
+        return
+    merged = {}
+    for column in table.columns:
+        if column in result["columns"]:
+            merged[column] = result["columns"][column]
+        elif column in earlier.get("columns", {}):
+            kept = earlier["columns"][column]
+            kept.setdefault(
+                "written_by",
+                {"command": earlier.get("command"), "machine": earlier.get("machine")},
+            )
+            merged[column] = kept
+    result["columns"] = merged
 
 
 def _calibration_figures(result: dict[str, Any], results: Path) -> dict[str, str]:

@@ -179,6 +179,15 @@ def _overview(result: dict[str, Any]) -> list[str]:
 
 def _column(column: str, data: dict[str, Any], table: str) -> list[str]:
     rows, lines = data["rows"], [f"## {column}", ""]
+    if "written_by" in data:
+        by = data["written_by"]
+        machine = by.get("machine") or {}
+        lines += [
+            f"Kept from the table written by `{by.get('command')}` on "
+            f"{machine.get('cpu', 'an unrecorded machine')}: this run's cells folder holds "
+            "none of this column's cells.",
+            "",
+        ]
     if table == "table1":
         truth = data.get("truth_nll")
         lines += [

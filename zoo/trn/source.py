@@ -206,6 +206,35 @@ class SurfaceSimulator:
         match = match_landmarks(rng, reference, scene, offset, angle, scale, config)
         return SurfaceDraw(match.condition, match.residual, match.match_class, kinds)
 
+    def draw_at(self, rng: np.random.Generator, offset: np.ndarray) -> SurfaceDraw:
+        r"""Draws rows whose landmarks lie at given true offsets from their window centres, as
+        a filter's prediction error places them in the loop, instead of the recipe's uniform
+        ones; everything else is drawn as :meth:`draw` draws it.
+
+        Arguments:
+            rng: The random generator.
+            offset: True offsets :math:`\tau` :math:`(n, 2)` in pixels, each within
+                ``config.max_offset`` per axis, so that the map patch holds the window.
+
+        Raises:
+            ValueError: An offset beyond ``config.max_offset``.
+        """
+        offset = np.asarray(offset, dtype=np.float64)
+        if offset.ndim != 2 or offset.shape[1] != 2:
+            raise ValueError(f"offsets must be of shape (n, 2), not {offset.shape}")
+        if np.abs(offset).max(initial=0.0) > self.config.max_offset:
+            raise ValueError(
+                f"offsets reach {np.abs(offset).max():g} px, beyond the config's max_offset "
+                f"{self.config.max_offset:g}, which sizes the map patch"
+            )
+        n = len(offset)
+        kinds = rng.choice(len(self.terrain_names), n, p=self.terrain_weights).astype(np.int8)
+        reference, scene = self._patches(rng, kinds)
+        angle = np.radians(rng.uniform(-self.config.rotation, self.config.rotation, n))
+        scale = 1 + rng.uniform(-self.config.scale, self.config.scale, n)
+        match = match_landmarks(rng, reference, scene, offset, angle, scale, self.config)
+        return SurfaceDraw(match.condition, match.residual, match.match_class, kinds)
+
     @property
     def bounds(self) -> tuple[float, float]:
         r"""The residual bounds :math:`\pm B` in both dimensions."""
