@@ -6,12 +6,18 @@ placed where the filter predicts the landmarks, and the matches update the filte
 model's landmark likelihood; the per-frame fix searches the same matches. Two models whose
 predictions coincide see the same matches (the camera's randomness is the frame's, not the
 model's), so their differences come from their densities and where those led the windows.
+Each model sees the surfaces cropped to its own condition side, so models of trn-synthetic
+(41 × 41) and trn-loop (65 × 65) fly the same matches. The filter's proposal carries a
+lost-track hypothesis (:attr:`FilterSettings.lost_probability`), so a filter that drifted
+while it saw no texture re-acquires from a fix its belief had ruled out.
 
 Reported per model: fix and filter errors as CEP50, 90th / 95th percentile and RMSE, the
 fraction of frames beyond three times the best model's median, lost track, the filter's NEES
-and 95%-ellipse coverage, and the time per frame of the likelihood and of the whole filter
-update on one core. Other per-frame fixes (:data:`FRAME_FIXES`: ``gtsam``, Levenberg–Marquardt
-on GTSAM factors) can fix each frame from the same matches, beside the grid fix.
+and 95%-ellipse coverage, the windows' true offsets, the frames to re-acquire after each
+textureless stretch and the re-acquisition events, and the time per frame of the likelihood
+and of the whole filter update on one core. Other per-frame fixes (:data:`FRAME_FIXES`:
+``gtsam``, Levenberg–Marquardt on GTSAM factors) can fix each frame from the same matches,
+beside the grid fix.
 """
 
 __all__ = [
@@ -61,6 +67,9 @@ r"""The fewest inlier matches of a frame that sees texture enough to fix the pos
 STRETCH_FRAMES = 3
 r"""The fewest consecutive frames short of texture that make a textureless stretch."""
 
+SUPPORT_PX = 1.0
+r"""How close a landmark's own position fix must lie to the frame's fix to support it."""
+
 REACQUIRED_PX = 1.0
 r"""The filter error within which a filter has re-acquired after a textureless stretch."""
 
@@ -85,6 +94,10 @@ class FilterSettings:
             square: the lost-track density of :meth:`~zoo.estimators.ParticleFilter.propose`
             is :math:`\rho / (2r)^2` for the search radius :math:`r`, so the filter re-acquires
             from a fix its belief rules out; 0 turns it off.
+        reacquire_support: The fewest landmarks whose own position fixes (where each one's
+            residual is zero) lie within :data:`SUPPORT_PX` of the frame's fix for the
+            hypothesis to be weighed: a fix that one or two false matches agree on, as over
+            water, is no evidence that the filter is lost.
         seed: Seed of the filter's own randomness (initial particles, process noise,
             resampling).
     """
@@ -96,6 +109,7 @@ class FilterSettings:
     proposal_fraction: float = 0.2
     proposal_std: float = 0.1
     lost_probability: float = 1e-3
+    reacquire_support: int = 3
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -108,6 +122,10 @@ class FilterSettings:
         if not 0 <= self.lost_probability < 1:
             raise InputError(
                 f"the lost-track probability must be in [0, 1), got {self.lost_probability}"
+            )
+        if self.reacquire_support < 1:
+            raise InputError(
+                f"the re-acquisition support must be at least 1, got {self.reacquire_support}"
             )
 
 
@@ -193,6 +211,13 @@ class _Timed:
         return values
 
 
+def _support(observation: Observation, position: np.ndarray) -> int:
+    r"""How many of a frame's landmarks put the camera within :data:`SUPPORT_PX` of
+    ``position`` by their own match alone (:math:`m_l - z_l`)."""
+    own = observation.landmarks - observation.matches
+    return int((np.hypot(*(own - position).T) <= SUPPORT_PX).sum())
+
+
 def _lost_mass(log_weights: np.ndarray, log_likelihood: np.ndarray, lost: np.ndarray) -> float:
     r"""The posterior probability of the lost-track hypothesis: the particles' shares of it,
     weighted by their posterior weights."""
@@ -235,8 +260,8 @@ def fly_model(
         InputError: An estimator that does not exist or does not suit the model.
     """
     likelihood = LandmarkLikelihood(model)
-    likelihood.check_surfaces()
     fixers = frame_fixers(model, estimators)
+    likelihood.check_surfaces()
     rng = np.random.default_rng(settings.seed)
     start_covariance = np.eye(2) * flight.start_std**2
     pf = ParticleFilter.from_gaussian(
@@ -292,7 +317,13 @@ def fly_model(
             fixed = time.perf_counter()
             lost = np.zeros(pf.n)
             if settings.proposal_fraction > 0 and np.isfinite(fix.log_likelihood):
-                lost = pf.propose(fix.position, proposal, settings.proposal_fraction, lost_density)
+                supported = _support(observation, fix.position) >= settings.reacquire_support
+                lost = pf.propose(
+                    fix.position,
+                    proposal,
+                    settings.proposal_fraction,
+                    lost_density if supported else 0.0,
+                )
             log_weights = pf.log_weights
             timed = _Timed(frame_likelihood)
             run.resampled[frame] = pf.update(timed).resampled

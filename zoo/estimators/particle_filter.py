@@ -325,9 +325,11 @@ class ParticleFilter:
         belief plus a hypothesis, of prior probability :math:`\rho`, that the position is
         anywhere in an area :math:`A` about the prediction, :math:`u = \rho / A` (where
         :math:`\rho \ll 1` its share of :math:`\hat p` is left out). The update then moves the
-        filter to a fix far from its belief when the fix explains the frame by more than
-        :math:`\log(1 / u)` nats beyond what the belief does (Thrun et al.'s mixture proposal
-        with a uniform alternative); with :math:`u = 0`, :math:`\pi = \hat p`.
+        filter to a fix far from its belief when the likelihood's mass about the fix, times
+        :math:`u`, outweighs its mean over the belief: for a likelihood peak of area
+        :math:`a` (px²), when the peak is :math:`\log(1 / (u a))` nats above what the belief
+        explains (Thrun et al.'s mixture proposal with a uniform alternative); with
+        :math:`u = 0`, :math:`\pi = \hat p`.
 
         References:
             | Robust Monte Carlo localization for mobile robots (Thrun et al., 2001)
