@@ -1,8 +1,9 @@
 """Every model in the loop of simulated TRN flights: fix and filter errors, lost track, timing.
 
 Flies each exported model (by default every family trained on `--dataset`, trn-synthetic@1.0.0
-or trn-loop@1.0.0, with that dataset's fixed Gaussian + uniform background as current practice) over the benchmark flight with several
-seeds (each seed a different procedural map, path, odometry and camera), with
+or trn-loop@1.0.0, with that dataset's fixed Gaussian + uniform background as current
+practice) over the benchmark flight with several seeds (each seed a different procedural map,
+path, odometry and camera), with
 `zoo.estimators.fly_model`: a particle filter of 1,000 particles and the per-frame fix over 30
 landmarks a frame. Pools the frames of all seeds per model and reports CEP50, p90, RMSE, the
 fraction of frames beyond 3x the best model's median, lost track (filter error beyond the search
