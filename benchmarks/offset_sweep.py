@@ -4,8 +4,8 @@ In the loop a filter places each landmark's search window at its prediction, so 
 true offset from the window centre is the filter's prediction error, which after a stretch
 without texture reaches the search radius. This benchmark draws surfaces with
 `SurfaceSimulator.draw_at` at chosen radial offsets r (0 to 16 px, the search radius, in a
-random direction per frame), with the trn-synthetic simulator otherwise, and scores every
-model on them:
+random direction per frame, plus a sub-pixel jitter), with the trn-synthetic simulator
+otherwise, and scores every model on them:
 
 - NLL per match class (inlier, outlier, multi-peak) and offset, with standard errors; a bounded
   model's NLL is over the rows within its bounds, and the share beyond them is reported;
@@ -58,7 +58,10 @@ def surfaces(frames: int, seed: int) -> dict:
     drawn = {}
     for radius in track(OFFSETS, description="surfaces"):
         angle = rng.uniform(0, 2 * np.pi, frames)
+        # A sub-pixel jitter: at whole-pixel offsets the peak's refinement errs least, which
+        # would flatter the centre bin.
         offset = radius * np.stack([np.sin(angle), np.cos(angle)], axis=1)
+        offset = np.clip(offset + rng.uniform(-0.5, 0.5, offset.shape), -16.0, 16.0)
         draw = simulator.draw_at(rng, np.repeat(offset, LANDMARKS, axis=0))
         drawn[radius] = {
             "condition": draw.condition,
@@ -129,8 +132,9 @@ def plot(results: dict, path: Path) -> None:
             axis.errorbar(offsets, nll, yerr=se, marker="o", ms=3, capsize=2, label=name)
         axes[3].plot(offsets, [rows[r]["fix_cep50"] for r in rows], marker="o", ms=3, label=name)
     for axis, match_class in zip(axes[:3], CLASSES, strict=True):
+        # A model scored beyond its bounds by its Gaussian alone reaches thousands of nats.
         axis.set(title=f"{match_class}s", xlabel="true offset from window centre (px)",
-                 ylabel="NLL (nats)")  # fmt: skip
+                 ylabel="NLL (nats, symmetric log scale)", yscale="symlog")  # fmt: skip
     axes[3].set(title=f"per-frame fix, {LANDMARKS} landmarks", xlabel="true offset (px)",
                 ylabel="fix CEP50 (px)", yscale="log")  # fmt: skip
     axes[0].legend(fontsize=8)
