@@ -9,6 +9,7 @@ __all__ = [
     "ensemble_of",
 ]
 
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -391,26 +392,19 @@ _TRN = (
 )
 
 # Table II's second column, the closed loop's regime (datasets/trn-loop.toml): true offsets over
-# the whole search range, 65 x 65 conditions. Its pixels cost the encoder 2.5 times those of
-# trn-synthetic's, so the gmm runs 24 epochs where trn-synthetic's runs 40; the flow runs the
-# 12 of its trn-synthetic cell.
-_LOOP = (
-    Cell(
-        "trn-loop",
-        "fixed-gaussian",
-        "fixed-gaussian",
-        hyperparameters={"background": True},
-        note="fixed Gaussian + background, as TRN systems use",
-    ),
-    Cell(
-        "trn-loop",
-        "gmm",
-        "gmm",
-        {"max_epochs": 24},
-        {"width": 128, "depth": 3, "components": 8, "background": True},
-        note="8 components and a background",
-    ),
-    Cell("trn-loop", "flow", "flow", {"max_epochs": 12}, {"width": 128, "depth": 3}),
+# the whole search range, 65 x 65 conditions. Its rows are trn-synthetic's; their pixels cost
+# the encoder 2.5 times those of trn-synthetic, so the gmm runs 24 epochs where trn-synthetic's
+# runs 40, and the flow the 12 of its trn-synthetic cell.
+_LOOP_EPOCHS = {"fixed-gaussian": {}, "gmm": {"max_epochs": 24}, "flow": {"max_epochs": 12}}
+_LOOP = tuple(
+    dataclasses.replace(
+        cell,
+        column="trn-loop",
+        training={**cell.training, **_LOOP_EPOCHS[cell.name]},
+        paper_row=None,
+    )
+    for cell in _TRN
+    if cell.name in _LOOP_EPOCHS
 )
 
 TABLES: dict[str, Table] = {
