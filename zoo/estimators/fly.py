@@ -132,13 +132,13 @@ class FilterSettings:
 @dataclass
 class FlightRun:
     r"""One estimator's flight: per frame the filter's prediction (where it placed the search
-    windows), its estimate and covariance, the fix, the
-    landmarks matched and how many of them were not inliers, the times in milliseconds of
-    encoding the surfaces, of the likelihood calls, of the filter's update (prediction,
-    proposal and update) and of the fix, whether the filter resampled, and the posterior
-    probability that it had lost track (:attr:`FilterSettings.lost_probability`; above 1/2, the
-    frame re-acquired from its fix); and by name the positions and milliseconds of the other
-    per-frame fixes flown. A frame without landmarks keeps the prediction as every estimate."""
+    windows), its estimate and covariance, the fix, the landmarks matched and how many of them
+    were not inliers, the times in milliseconds of encoding the surfaces, of the likelihood
+    calls, of the filter's update (prediction, proposal and update) and of the fix, whether
+    the filter resampled, and the posterior probability that it had lost track
+    (:attr:`FilterSettings.lost_probability`; above 1/2, the frame re-acquired from its fix);
+    and by name the positions and milliseconds of the other per-frame fixes flown. A frame
+    without landmarks keeps the prediction as every estimate."""
 
     prediction: np.ndarray
     filter_estimate: np.ndarray
