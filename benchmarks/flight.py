@@ -120,6 +120,29 @@ def pooled(per_seed: list[dict], name: str, best_fix: float, best_filter: float)
     }
 
 
+def pooled_rows(per_seed: list[dict], names) -> tuple[dict, float]:
+    """Every model's statistics over the frames of every seed (`pooled`), each measured
+    against the best fix and filter medians among them; and that best fix median."""
+
+    def medians(series: str) -> list[float]:
+        return [
+            float(np.median(np.concatenate([s["models"][n]["series"][series] for s in per_seed])))
+            for n in names
+        ]
+
+    best_fix, best_filter = min(medians("fix_error")), min(medians("filter_error"))
+    return {name: pooled(per_seed, name, best_fix, best_filter) for name in names}, best_fix
+
+
+def load_models(folders) -> dict:
+    """The exported models by model id."""
+    models = {}
+    for folder in folders:
+        model = DensityModel.load(folder)
+        models[model.model_id] = model
+    return models
+
+
 def fly_seeds(recipe, seeds, models, settings, console, figures=None, estimators=()) -> list:
     """Every model over the flight of each seed, with the other per-frame fixes `estimators`
     for the models that suit them; the per-seed results of `summarise`, and the first seed's
@@ -271,10 +294,7 @@ def stress(args, console) -> None:
     recipes = sorted(Path("flights/stress").glob("*.toml"))
     moon_map(Path("flights/stress"))
     folders = args.models or [folder for folder in STRESS_MODELS if folder.is_dir()]
-    models = {}
-    for folder in folders:
-        model = DensityModel.load(folder)
-        models[model.model_id] = model
+    models = load_models(folders)
     settings = FilterSettings(particles=args.particles)
     flights, targets = {}, []
     for path in recipes:
@@ -283,23 +303,9 @@ def stress(args, console) -> None:
             recipe = dataclasses.replace(recipe, frames=args.frames)
         seeds = [recipe.seed + k for k in range(args.stress_seeds)]
         per_seed = fly_seeds(recipe, seeds, models, settings, console)
-        filters = {
-            name: np.concatenate([s["models"][name]["series"]["filter_error"] for s in per_seed])
-            for name in models
-        }
-        fixes = {
-            name: np.concatenate([s["models"][name]["series"]["fix_error"] for s in per_seed])
-            for name in models
-        }
-        best_fix = min(float(np.median(e)) for e in fixes.values())
-        best_filter = min(float(np.median(e)) for e in filters.values())
-        rows = {
-            name: {
-                **pooled(per_seed, name, best_fix, best_filter),
-                "reacquisition": reacquisition_summary(per_seed, name),
-            }
-            for name in models
-        }
+        rows, _ = pooled_rows(per_seed, models)
+        for name, row in rows.items():
+            row["reacquisition"] = reacquisition_summary(per_seed, name)
         flights[recipe.name] = {"recipe": str(path), "seeds": seeds, "models": rows}
         console.print(table(f"{recipe.name}: seeds {seeds}, {recipe.frames} frames", rows))
         console.print(reacquisition_table(recipe.name, rows))
@@ -418,23 +424,12 @@ def main() -> None:
         for folder in (Path("export") / f"{family}.{args.dataset}" for family in FAMILIES)
         if folder.is_dir()
     ]
-    models = {}
-    for folder in folders:
-        model = DensityModel.load(folder)
-        models[model.model_id] = model
+    models = load_models(folders)
     settings = FilterSettings(particles=args.particles)
 
     figures = args.json.with_suffix("")
     per_seed = fly_seeds(recipe, args.seeds, models, settings, console, figures, args.estimator)
-    fixes = {name: np.concatenate([s["models"][name]["series"]["fix_error"] for s in per_seed])
-             for name in models}  # fmt: skip
-    filters = {
-        name: np.concatenate([s["models"][name]["series"]["filter_error"] for s in per_seed])
-        for name in models
-    }
-    best_fix = min(float(np.median(e)) for e in fixes.values())
-    best_filter = min(float(np.median(e)) for e in filters.values())
-    rows = {name: pooled(per_seed, name, best_fix, best_filter) for name in models}
+    rows, best_fix = pooled_rows(per_seed, models)
     dead_reckoning = error_summary(
         np.concatenate([s["dead_reckoning"]["series"] for s in per_seed])
     )

@@ -377,9 +377,8 @@ def summarise(
     for name, run in runs.items():
         fix, filtered = errors[name]
         offsets = np.abs(run.prediction - truth).max(axis=1)
-        stretches = textureless_stretches(
-            run.landmarks - run.non_inliers, TEXTURE_INLIERS, STRETCH_FRAMES
-        )
+        inliers = run.landmarks - run.non_inliers
+        stretches = textureless_stretches(inliers, TEXTURE_INLIERS, STRETCH_FRAMES)
         events = np.flatnonzero(run.lost_mass > 0.5)
         models[name] = {
             "fix": error_summary(fix, best_fix),
@@ -429,7 +428,7 @@ def summarise(
                 "filter_error": filtered.round(4).tolist(),
                 "filter_estimate": run.filter_estimate.round(3).tolist(),
                 "window_offset": offsets.round(4).tolist(),
-                "inliers": (run.landmarks - run.non_inliers).tolist(),
+                "inliers": inliers.tolist(),
             },
         }
     return {
