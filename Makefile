@@ -5,7 +5,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint bench data
+.PHONY: demo test lint bench data pretrained
 
 $(STAMP): pyproject.toml
 	python3 -m venv $(VENV)
@@ -31,3 +31,17 @@ data: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) benchmarks/build_data.py
+
+# The shipped models in pretrained/: cells of the paper's tables, each trained, scored, exported,
+# timed and carded by `zoo reproduce`, then published under its model id. Hours of CPU: each
+# cell's training time is in cards/results/. A published version never changes, so a retrained
+# cell is published under a new version (VERSION=1.0.1).
+VERSION ?= 1.0.0
+SHIPPED := $(shell cat pretrained/cells.txt 2>/dev/null)
+pretrained: $(STAMP)
+	for cell in $(SHIPPED); do \
+		set -- $$(echo $$cell | tr / ' '); \
+		$(VENV)/bin/zoo reproduce $$1 --column $$2 --family $$3 || exit 1; \
+		$(VENV)/bin/zoo publish runs/reproduce/$$2/$$3/export --registry pretrained \
+			--version $(VERSION) --command "zoo reproduce $$1 --column $$2 --family $$3" || exit 1; \
+	done

@@ -110,9 +110,9 @@ def test_zoo_models_lists_exports_with_their_card_and_bench(scored, built, tmp_p
     flow, gmm = rows
     assert gmm["nll"] == pytest.approx(metrics["nll"]["nll_finite"], rel=1e-5)
     assert gmm["log_prob_us"] > 0 and flow["nll"] is None and flow["log_prob_us"] is None
-    assert run(["models", str(tmp_path)]) == 0
+    assert run(["models", "--local", str(tmp_path)]) == 0
     assert "2 exported models" in capsys.readouterr().out
-    assert run(["models", str(tmp_path / "absent")]) == 2
+    assert run(["models", "--local", str(tmp_path / "absent")]) == 2
 
 
 def test_a_trn_card_breaks_the_nll_down_by_match_class_and_terrain(tmp_path):

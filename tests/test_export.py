@@ -37,9 +37,11 @@ def test_graphs_manifest_and_metadata(exported, case):
     assert manifest["family"] == family and set(manifest["graphs"]) == GRAPHS[family]
     assert manifest["opset"] >= 18 and manifest["run"]["model_sha256"]
     assert manifest["support"] == ("bounds" if family == "discretized" else "real")
-    # Single-file graphs: nothing beside them but the manifest and the test data.
+    # The graphs, one weights file, the manifest and the test data: nothing else.
     files = {p.name for p in result.folder.iterdir()}
-    assert files == {"manifest.json", *GRAPHS[family], *(f"{g}.onnx" for g in GRAPHS[family])}
+    graphs = {*GRAPHS[family], *(f"{g}.onnx" for g in GRAPHS[family])}
+    assert files == {"manifest.json", "weights.bin", *graphs}
+    assert manifest["format"] == "aleatoric-zoo/export/2"
     for name, entry in manifest["graphs"].items():
         path = result.folder / entry["file"]
         assert hashlib.sha256(path.read_bytes()).hexdigest() == entry["sha256"]
@@ -54,6 +56,35 @@ def test_graphs_manifest_and_metadata(exported, case):
         # The batch axis is dynamic, named as in the manifest.
         first = model.graph.input[0].type.tensor_type.shape.dim[0]
         assert first.dim_param == "batch" and not first.HasField("dim_value")
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_the_weights_are_stored_once_for_every_graph(exported, case):
+    result = exported[case]
+    weights = result.manifest["weights"]
+    blob = (result.folder / "weights.bin").read_bytes()
+    assert hashlib.sha256(blob).hexdigest() == weights["sha256"] and len(blob) == weights["bytes"]
+    # Each distinct tensor once, at aligned offsets.
+    stored = {(t["offset"], t["length"]) for t in weights["tensors"]}
+    contents = [blob[offset : offset + length] for offset, length in stored]
+    assert len(set(contents)) == len(contents)
+    assert all(offset % 64 == 0 for offset, _ in stored)
+    used = set()
+    for name, entry in result.manifest["graphs"].items():
+        path = result.folder / entry["file"]
+        graph = onnx.load(str(path), load_external_data=False)
+        external = {t.name for t in graph.graph.initializer if t.data_location == 1}
+        assert external == set(entry["initializers"]), name
+        # Only small tensors stay inside a graph.
+        assert all(len(t.raw_data) < 1024 for t in graph.graph.initializer if t.data_location != 1)
+        used |= set(entry["initializers"].values())
+        # Any ONNX runtime loads the graph from its folder and gives its test data.
+        inputs, outputs = read_test_data(result.folder / entry["test_data"])
+        got = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"]).run(None, inputs)
+        for have, want in zip(got, outputs.values(), strict=True):
+            finite = np.isfinite(want)
+            np.testing.assert_allclose(have[finite], want[finite], rtol=1e-4, atol=1e-4)
+    assert used == set(range(len(weights["tensors"])))
 
 
 @pytest.mark.parametrize("case", list(CASES))

@@ -37,6 +37,11 @@ def test_every_cell_has_a_family_and_every_paper_row_a_value():
         assert len(names) == len(set(names))
     # the discretized family only where K <= 3
     assert not select_cells(TABLES["table1"], ["scalar-k6"], ["discretized"])
+    # A row's name is that row alone; a family that names no row, all of its rows.
+    picked = select_cells(TABLES["table2"], ["trn-synthetic"], ["gmm", "discretized"])
+    assert [cell.name for cell in picked] == ["gmm", "discretized"]
+    ensembles = select_cells(TABLES["table1"], None, ["ensemble"])
+    assert [(cell.column, cell.name) for cell in ensembles] == [("scalar-k2", "gmm-ensemble")]
 
 
 def test_quick_writes_the_table_beside_the_paper_cards_and_exports(quick):
@@ -103,6 +108,30 @@ def test_a_folder_of_another_run_is_refused(quick):
     finally:
         config.write_text(saved)
         (config.parent / "record.bak").rename(config.parent / RECORD)
+
+
+def test_a_streamed_run_is_the_same_run_and_resumes(quick):
+    # A split too large for memory streams, and its run records the one stream it resolved.
+    root, _ = quick
+    folder = root / "param-k1" / "gmm"
+    config = folder / "config.json"
+    saved = config.read_text()
+    data = json.loads(saved)
+    data["training"]["streams"] = 1
+    config.write_text(json.dumps(data))
+    (folder / RECORD).rename(folder / "record.bak")
+    weights = (folder / "model.safetensors").stat().st_mtime_ns
+    try:
+        reproduce("table1", root=root, columns=["param-k1"], rows=["gmm"], quick=True)
+        assert (folder / "model.safetensors").stat().st_mtime_ns == weights
+        data["training"]["streams"] = 2
+        config.write_text(json.dumps(data))
+        (folder / RECORD).unlink()
+        with pytest.raises(InputError, match="holds a run of other settings"):
+            reproduce("table1", root=root, columns=["param-k1"], rows=["gmm"], quick=True)
+    finally:
+        config.write_text(saved)
+        (folder / "record.bak").rename(folder / RECORD)
 
 
 @pytest.mark.parametrize(
@@ -186,8 +215,9 @@ def test_an_ensemble_cell_trains_its_seeds_then_combines_them(tmp_path, monkeypa
         _train(task)
 
 
-def test_a_table_keeps_the_columns_its_root_holds_no_cell_of(tmp_path):
-    from zoo.reproduce.run import _keep_earlier_columns
+def test_a_table_keeps_the_cells_its_root_holds_no_record_of(tmp_path):
+    from zoo.reproduce.run import _keep_earlier_cells
+    from zoo.reproduce.tables import _name
 
     table = TABLES["table2"]
     earlier = {
@@ -195,21 +225,32 @@ def test_a_table_keeps_the_columns_its_root_holds_no_cell_of(tmp_path):
         "quick": False,
         "command": "zoo reproduce table2",
         "machine": {"cpu": "the earlier CPU"},
-        "columns": {"trn-synthetic": {"rows": ["earlier"]}, "trn-loop": {"rows": ["stale"]}},
+        "columns": {
+            "trn-synthetic": {"rows": [{"name": "gmm", "nll": 1.0}]},
+            "trn-loop": {"rows": [{"name": "flow", "nll": 2.0}, {"name": "gmm", "nll": 3.0}]},
+        },
     }
     path = tmp_path / "table2.json"
     path.write_text(json.dumps(earlier))
-    result = {"columns": {"trn-loop": {"rows": ["new"]}}}
-    _keep_earlier_columns(result, path, table)
-    # In the table's column order; a column run now replaces the earlier one whole.
+    result = {"columns": {"trn-loop": {"rows": [{"name": "gmm", "nll": 4.0}], "extra": 1}}}
+    _keep_earlier_cells(result, path, table)
+    # In the table's column order; a column of no record here is kept whole, with its writer.
     assert list(result["columns"]) == ["trn-synthetic", "trn-loop"]
-    assert result["columns"]["trn-loop"] == {"rows": ["new"]}
     kept = result["columns"]["trn-synthetic"]
-    assert kept["rows"] == ["earlier"] and kept["written_by"]["command"] == "zoo reproduce table2"
+    assert kept["written_by"] == {"command": "zoo reproduce table2", "machine": earlier["machine"]}
+    # In a column run now, its rows replace theirs; the others stay, in the table's row order,
+    # each saying who wrote it.
+    loop = result["columns"]["trn-loop"]
+    assert loop["extra"] == 1 and "written_by" not in loop
+    assert [(row["name"], row["nll"]) for row in loop["rows"]] == [("gmm", 4.0), ("flow", 2.0)]
+    assert "written_by" not in loop["rows"][0]
+    assert loop["rows"][1]["written_by"]["command"] == "zoo reproduce table2"
+    assert [_name(row) for row in loop["rows"]] == ["gmm", "flow †"]
     # A quick table, or none, keeps nothing.
     path.write_text(json.dumps({**earlier, "quick": True}))
-    result = {"columns": {"trn-loop": {"rows": ["new"]}}}
-    _keep_earlier_columns(result, path, table)
+    result = {"columns": {"trn-loop": {"rows": [{"name": "gmm"}]}}}
+    _keep_earlier_cells(result, path, table)
     assert list(result["columns"]) == ["trn-loop"]
-    _keep_earlier_columns(result, tmp_path / "none.json", table)
+    assert len(result["columns"]["trn-loop"]["rows"]) == 1
+    _keep_earlier_cells(result, tmp_path / "none.json", table)
     assert list(result["columns"]) == ["trn-loop"]

@@ -287,6 +287,17 @@ def test_bad_export_folders_are_refused(built, tmp_path):
     with pytest.raises(ChecksumError, match="params.onnx does not match the sha256"):
         DensityModel.load(folder)
 
+    folder = _copy(built, tmp_path / "weights")
+    weights = folder / "weights.bin"
+    data = bytearray(weights.read_bytes())
+    data[-1] ^= 0xFF
+    weights.write_bytes(bytes(data))
+    with pytest.raises(ChecksumError, match="weights.bin does not match the sha256"):
+        DensityModel.load(folder)
+    weights.unlink()
+    with pytest.raises(InputError, match="weights.bin is missing"):
+        DensityModel.load(folder)
+
     # A graph moved in place of another, with a manifest edited to match: its own metadata
     # says what it is.
     folder = _copy(built, tmp_path / "swapped")
@@ -341,6 +352,8 @@ def test_manifest_schema(built):
     assert manifest["hyperparameters"]["bins"] == 16
     assert manifest["dataset"]["identifier"] == "tiny-k2@1.0.0"
     assert set(manifest["producer"]) >= {"aleatoric-zoo", "torch", "onnx", "onnxruntime"}
+    weights = manifest["weights"]
+    beyond = {**weights["tensors"][0], "offset": weights["bytes"]}
     for broken, message in [
         ([], "not a JSON object"),
         ({**manifest, "format": "other/1"}, "format 'other/1'"),
@@ -355,7 +368,15 @@ def test_manifest_schema(built):
         (_graph(manifest, "log_prob", file="../../elsewhere.onnx"), "not an .onnx file of"),
         (_graph(manifest, "sample", noise=[{"name": "u"}]), "neither uniform nor normal"),
         ({**manifest, "condition_range": {"image": False}}, "condition_range is not a range"),
+        ({k: v for k, v in manifest.items() if k != "weights"}, "weights need file"),
+        ({**manifest, "weights": {**weights, "file": "../w.bin"}}, "is not a file of the folder"),
+        ({**manifest, "weights": {**weights, "tensors": [beyond]}}, "does not lie in weights.bin"),
+        (_graph(manifest, "log_prob", initializers={"w": 99}), "no table of its initializers"),
+        ({**manifest, "format": "aleatoric-zoo/export/1", "weights": None}, None),
     ]:
+        if message is None:
+            check_manifest(broken)  # format 1: every graph holds its own weights
+            continue
         with pytest.raises(InputError, match=message):
             check_manifest(broken)
 

@@ -6,7 +6,13 @@ Each export folder's ``manifest.json`` gives the model, family, data and shapes;
 bench leave those columns empty.
 """
 
-__all__ = ["catalogue", "catalogue_table"]
+__all__ = [
+    "catalogue",
+    "catalogue_table",
+    "describe_export",
+    "registry_catalogue",
+    "registry_table",
+]
 
 import json
 import re
@@ -20,7 +26,9 @@ from zoo.runtime import MANIFEST, check_manifest
 _NLL = re.compile(r"\{type: nll, value: ([^,]+),")
 
 
-def _entry(folder: Path) -> dict[str, Any] | None:
+def describe_export(folder: Path) -> dict[str, Any] | None:
+    r"""One export folder's line: model, family, dataset, shapes, test NLL (from its card),
+    batch-1 ``log_prob`` latency (from its bench); ``None`` if it is not an export folder."""
     try:
         manifest = json.loads((folder / MANIFEST).read_text())
         check_manifest(manifest)
@@ -60,7 +68,11 @@ def catalogue(root: Path) -> list[dict[str, Any]]:
     root = Path(root)
     if not root.is_dir():
         raise InputError(f"{root} is not a folder")
-    rows = [row for manifest in sorted(root.rglob(MANIFEST)) if (row := _entry(manifest.parent))]
+    rows = [
+        row
+        for manifest in sorted(root.rglob(MANIFEST))
+        if (row := describe_export(manifest.parent))
+    ]
     return sorted(rows, key=lambda row: row["model_id"])
 
 
@@ -83,5 +95,76 @@ def catalogue_table(rows: list[dict[str, Any]], root: Path) -> Any:
             "×".join(map(str, row["condition_shape"])),
             f"{row['nll']:.4f}" if row["nll"] is not None else "",
             f"{row['log_prob_us']:.1f}" if row["log_prob_us"] is not None else "",
+        )
+    return table
+
+
+def registry_catalogue(
+    registry: str | None = None, cache: Path | None = None
+) -> tuple[str, list[dict[str, Any]]]:
+    r"""The newest version of every model of a registry, with its card's summary, size and
+    the versions in the cache; where the registry cannot be reached, the cached models, with a
+    warning.
+
+    Returns:
+        The registry's name and its rows, sorted by name.
+    """
+    import warnings
+
+    from zoo.registry import RegistryUnreachable, cache_root, cached_versions, read_index
+    from zoo.registry.fetch import ENTRY
+    from zoo.registry.index import default_registry, version_key
+
+    where = str(registry if registry is not None else default_registry())
+    cache = cache if cache is not None else cache_root()
+    try:
+        models = read_index(where)["models"]
+    except RegistryUnreachable as error:
+        warnings.warn(f"{error}; listing the cached models only", stacklevel=2)
+        models = {}
+        for folder in sorted(cache.glob(f"*/*/{ENTRY}")):
+            entry = json.loads(folder.read_text())
+            models.setdefault(folder.parent.parent.name, {})[folder.parent.name] = entry
+    rows = []
+    for name, versions in sorted(models.items()):
+        newest = max(versions, key=version_key)
+        entry = versions[newest]
+        rows.append(
+            {
+                **entry.get("card", {}),
+                "model_id": name,
+                "version": newest,
+                "bytes": entry.get("bytes"),
+                "cached": cached_versions(name, cache),
+            }
+        )
+    return where, rows
+
+
+def registry_table(where: str, rows: list[dict[str, Any]]) -> Any:
+    r"""A :class:`rich.table.Table` of :func:`registry_catalogue`'s rows."""
+    from rich.table import Table
+
+    table = Table(title=f"{len(rows)} models in {where}")
+    columns = ("model", "version", "family", "dataset", "test NLL", "log_prob µs", "MB", "cached")
+    for column in columns:
+        numeric = column in ("test NLL", "log_prob µs", "MB")
+        # A name is read to be typed: whole on one line, the other columns fold around it.
+        table.add_column(
+            column,
+            justify="right" if numeric else "left",
+            overflow="fold",
+            no_wrap=column == "model",
+        )
+    for row in rows:
+        table.add_row(
+            row["model_id"],
+            row["version"],
+            row.get("family") or "",
+            row.get("dataset") or "",
+            f"{row['nll']:.4f}" if row.get("nll") is not None else "",
+            f"{row['log_prob_us']:.1f}" if row.get("log_prob_us") is not None else "",
+            f"{row['bytes'] / 1e6:.2f}" if row.get("bytes") else "",
+            ", ".join(row["cached"]) or "no",
         )
     return table

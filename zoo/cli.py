@@ -250,9 +250,12 @@ def ensemble_command(
 
 @app.command("bench")
 def bench_command(
-    export: Annotated[Path, typer.Argument(help="An export folder written by zoo export.")],
+    export: Annotated[
+        str, typer.Argument(help="An export folder, or a registry model's NAME[@VERSION].")
+    ],
     json: Annotated[
-        Path | None, typer.Option("--json", help="Results file [EXPORT/bench.json].")
+        Path | None,
+        typer.Option("--json", help="Results file [EXPORT/bench.json; runs/bench/NAME.json]."),
     ] = None,
     threads: Annotated[int, typer.Option(help="Threads of onnxruntime and of torch.")] = 1,
     torch: Annotated[bool, typer.Option(help="Time torch eager too, if the run is here.")] = True,
@@ -264,7 +267,11 @@ def bench_command(
 
     results = bench(export, threads=threads, torch_eager=torch, seconds=seconds)
     console.print(bench_table(results))
-    path = json if json is not None else export / "bench.json"
+    # A pulled model's folder is the cache's, checked against its sha256: never written to.
+    local = Path(export).is_dir()
+    default = Path(export) / "bench.json" if local else Path("runs/bench") / f"{export}.json"
+    path = json if json is not None else default
+    path.parent.mkdir(parents=True, exist_ok=True)
     write_json(path, results)
     console.print(f"wrote {path}")
 
@@ -273,7 +280,8 @@ def bench_command(
 def fly_command(
     flight: Annotated[Path, typer.Argument(help="Flight recipe TOML, e.g. flights/tiny.toml.")],
     model: Annotated[
-        list[Path], typer.Option(help="An export folder (K = 2); repeat for more models.")
+        list[str],
+        typer.Option(help="An export folder or registry name (K = 2); repeat for more models."),
     ],
     out: Annotated[Path | None, typer.Option(help="Output folder [runs/fly.<flight>].")] = None,
     particles: Annotated[int, typer.Option(help="Particles of the filter.")] = 1000,
@@ -311,14 +319,64 @@ def card_command(
         console.print(f"wrote {path}")
 
 
+DEMO_MODELS = ("fixed-gaussian.trn-loop", "gmm.trn-loop")
+r"""The shipped TRN models ``zoo quickstart`` flies: today's fixed Gaussian + background and
+the learned mixture, trained on surfaces at every offset of the search window."""
+
+RegistryOption = Annotated[
+    str | None,
+    typer.Option(help="A registry folder or http(s) URL [$ZOO_REGISTRY, else pretrained/]."),
+]
+
+
 @app.command("models")
 def models_command(
-    root: Annotated[Path, typer.Argument(help="A folder of export folders.")] = Path("export"),
+    registry: RegistryOption = None,
+    local: Annotated[
+        Path | None, typer.Option(help="List the export folders under this folder instead.")
+    ] = None,
 ) -> None:
-    r"""List the exported models under a folder, with their test NLL and latency."""
-    from zoo.catalogue import catalogue, catalogue_table
+    r"""List a registry's models (family, data, test NLL, latency, size, cached versions)."""
+    from zoo.catalogue import catalogue, catalogue_table, registry_catalogue, registry_table
 
-    console.print(catalogue_table(catalogue(root), root))
+    if local is not None:
+        console.print(catalogue_table(catalogue(local), local))
+        return
+    console.print(registry_table(*registry_catalogue(registry)))
+
+
+@app.command("pull")
+def pull_command(
+    name: Annotated[str, typer.Argument(help="NAME[@VERSION], e.g. gmm.trn-loop.")],
+    registry: RegistryOption = None,
+    force: Annotated[bool, typer.Option(help="Fetch again, even if cached.")] = False,
+) -> None:
+    r"""Fetch a registry's model into the cache (sha256-verified); print its folder."""
+    from zoo.registry import pull
+
+    console.print(str(pull(name, registry=registry, force=force)), highlight=False)
+
+
+@app.command("publish")
+def publish_command(
+    export: Annotated[
+        Path, typer.Argument(help="An export folder, with README.md and bench.json.")
+    ],
+    registry: Annotated[Path, typer.Option(help="The registry folder to add it to.")],
+    version: Annotated[str, typer.Option(help="Its version, MAJOR.MINOR.PATCH.")] = "1.0.0",
+    command: Annotated[
+        str | None, typer.Option(help="The command that trained it, kept in the index.")
+    ] = None,
+) -> None:
+    r"""Add an export folder to a registry folder; a published version never changes."""
+    from zoo.registry import publish
+
+    entry = publish(export, registry, version=version, command=command)
+    name = entry["card"]["model_id"]
+    console.print(
+        f"{name}@{version}: {len(entry['files'])} files, {entry['bytes'] / 1e6:.2f} MB, "
+        f"in {registry}"
+    )
 
 
 @app.command("reproduce")
@@ -328,7 +386,8 @@ def reproduce_command(
         list[str] | None, typer.Option(help="A column (dataset) to run; repeat for more.")
     ] = None,
     family: Annotated[
-        list[str] | None, typer.Option(help="A row (name or family) to run; repeat for more.")
+        list[str] | None,
+        typer.Option(help="A row (its name, or a family no row is named) to run; repeat."),
     ] = None,
     root: Annotated[Path, typer.Option(help="Folder of the cells.")] = Path("runs/reproduce"),
     workers: Annotated[int, typer.Option(help="Cells trained at once, one core each.")] = 1,
@@ -369,9 +428,13 @@ def quickstart(
     recipe: Annotated[Path, typer.Option(help="The quickstart recipe.")] = Path(
         "datasets/quickstart.toml"
     ),
+    flight: Annotated[Path, typer.Option(help="The flight the shipped TRN models fly.")] = Path(
+        "flights/tiny.toml"
+    ),
+    registry: RegistryOption = None,
 ) -> None:
     r"""The main job: build the quickstart data, train a gmm, evaluate it against the truth,
-    export it to ONNX and bench it."""
+    export it to ONNX and bench it; then fly the shipped TRN models in a particle filter."""
     from zoo.bench import bench, bench_table
     from zoo.checkpoint import CONFIG
     from zoo.data import build_dataset, load_recipe
@@ -401,6 +464,14 @@ def quickstart(
     console.print(bench_table(results))
     write_json(exported.folder / "bench.json", results)
     console.print(f"wrote {exported.folder} and its bench.json")
+
+    from zoo.estimators import flight_table, fly
+    from zoo.registry import pull
+
+    folders = [pull(name, registry=registry) for name in DEMO_MODELS]
+    flown = fly(flight, folders, out=out / "runs" / "fly.quickstart")
+    console.print(flight_table(flown))
+    console.print(f"wrote {flown['out']}/flight.json, tracks.png, errors.png and cdf.png")
 
 
 def _warning_line(message: Warning | str, *_: Any, **__: Any) -> None:

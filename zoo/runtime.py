@@ -58,8 +58,13 @@ class OutOfRangeWarning(UserWarning):
     r"""Conditions lie outside the training data: the density there is a guess."""
 
 
-EXPORT_FORMAT = "aleatoric-zoo/export/1"
+EXPORT_FORMAT = "aleatoric-zoo/export/2"
+r"""The format of the exports this version writes: format 1 with the weights stored once, in
+``weights.bin``, for every graph (:mod:`zoo.export.weights`)."""
+READABLE_FORMATS = ("aleatoric-zoo/export/1", EXPORT_FORMAT)
+r"""The formats :meth:`DensityModel.load` opens: format 1's graphs each hold their weights."""
 MANIFEST = "manifest.json"
+_WEIGHT_DTYPES = ("float32", "float64", "int64", "int32", "bool")
 _GRAPH_KEYS = ("file", "sha256", "inputs", "outputs")
 _MODEL_KEYS = ("format", "model_id", "family", "K", "condition_shape", "bounds", "graphs")
 
@@ -79,8 +84,8 @@ def check_manifest(manifest: Any, where: str = MANIFEST) -> None:
     missing = [key for key in _MODEL_KEYS if key not in manifest]
     if missing:
         fail(f"no {', '.join(missing)}")
-    if manifest["format"] != EXPORT_FORMAT:
-        fail(f"format {manifest['format']!r}, want {EXPORT_FORMAT!r}")
+    if manifest["format"] not in READABLE_FORMATS:
+        fail(f"format {manifest['format']!r}, want one of {', '.join(READABLE_FORMATS)}")
     if not isinstance(manifest["K"], int) or manifest["K"] < 1:
         fail(f"K = {manifest['K']!r}")
     shape = manifest["condition_shape"]
@@ -111,12 +116,49 @@ def check_manifest(manifest: Any, where: str = MANIFEST) -> None:
                     "normal",
                 ):
                     fail(f"noise {spec!r} is neither uniform nor normal")
+    if manifest["format"] == EXPORT_FORMAT:
+        _check_weights(manifest, fail)
     condition_range = manifest.get("condition_range")
     if condition_range is not None:
         try:
             ConditionRange.from_json(condition_range)
         except (KeyError, TypeError, ValueError):
             fail("condition_range is not a range of the training conditions")
+
+
+def _check_weights(manifest: dict[str, Any], fail: Callable[[str], None]) -> None:
+    r"""Checks the ``weights`` entry and every graph's table of initializers into it."""
+    weights = manifest.get("weights")
+    if not isinstance(weights, dict) or any(
+        key not in weights for key in ("file", "sha256", "bytes", "tensors")
+    ):
+        fail("weights need file, sha256, bytes and tensors")
+    file = weights["file"]
+    if not isinstance(file, str) or Path(file).name != file or file.endswith(".onnx"):
+        fail(f"weights file {file!r} is not a file of the folder")
+    tensors = weights["tensors"]
+    if not isinstance(tensors, list):
+        fail("weights tensors is not a list")
+    for tensor in tensors:
+        try:
+            dtype = np.dtype(tensor["dtype"])
+            shape = [int(s) for s in tensor["shape"]]
+            offset, length = int(tensor["offset"]), int(tensor["length"])
+        except (KeyError, TypeError, ValueError):
+            fail(f"weight tensor {tensor!r} needs offset, length, dtype and shape")
+        if (
+            tensor["dtype"] not in _WEIGHT_DTYPES
+            or offset < 0
+            or offset + length > weights["bytes"]
+            or length != dtype.itemsize * int(np.prod(shape))
+        ):
+            fail(f"weight tensor {tensor!r} does not lie in {file}")
+    for name, graph in manifest["graphs"].items():
+        table = graph.get("initializers")
+        if not isinstance(table, dict) or not all(
+            isinstance(i, int) and 0 <= i < len(tensors) for i in table.values()
+        ):
+            fail(f"graph {name!r} has no table of its initializers in {file}")
 
 
 def _read_manifest(folder: Path) -> dict[str, Any]:
@@ -133,8 +175,58 @@ def _read_manifest(folder: Path) -> dict[str, Any]:
     return manifest
 
 
-def _session(data: bytes, path: Path, threads: int) -> ort.InferenceSession:
+def _folder(path: str | Path, registry: str | None) -> Path:
+    r"""The export folder of ``path``: itself if it is a folder, else the cached copy of the
+    registry model it names (:func:`zoo.registry.pull`)."""
+    folder = Path(path)
+    text = str(path)
+    if folder.is_dir() or "/" in text or "\\" in text or text.startswith("."):
+        return folder
+    from zoo.registry import pull
+    from zoo.registry.index import UnknownModel
+
+    try:
+        return pull(text, registry=registry)
+    except UnknownModel as error:
+        raise InputError(f"{text} is not an export folder, and {error}") from None
+
+
+def _read_file(file: Path) -> bytes:
+    try:
+        return file.read_bytes()
+    except FileNotFoundError:
+        raise InputError(f"{file} is missing; the export folder is incomplete") from None
+    except OSError as error:
+        raise InputError(f"cannot read {file}: {error.strerror}") from None
+
+
+def _read_weights(folder: Path, manifest: dict[str, Any]) -> list[ort.OrtValue]:
+    r"""The tensors of the folder's ``weights.bin``, each once, checked against the manifest:
+    every session of the model is given these same buffers."""
+    weights = manifest.get("weights")
+    if weights is None:
+        return []
+    file = folder / weights["file"]
+    data = bytearray(_read_file(file))
+    if hashlib.sha256(data).hexdigest() != weights["sha256"] or len(data) != weights["bytes"]:
+        raise ChecksumError(f"{file} does not match the sha256 in {MANIFEST}")
+    buffer = np.frombuffer(data, dtype=np.uint8)
+    return [
+        ort.OrtValue.ortvalue_from_numpy(
+            buffer[t["offset"] : t["offset"] + t["length"]]
+            .view(np.dtype(t["dtype"]))
+            .reshape(t["shape"])
+        )
+        for t in weights["tensors"]
+    ]
+
+
+def _session(
+    data: bytes, path: Path, threads: int, initializers: dict[str, ort.OrtValue]
+) -> ort.InferenceSession:
     options = ort.SessionOptions()
+    if initializers:
+        options.add_external_initializers(list(initializers), list(initializers.values()))
     options.intra_op_num_threads = threads
     options.inter_op_num_threads = 1
     options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
@@ -219,22 +311,31 @@ class DensityModel:
 
     @classmethod
     def load(
-        cls, path: str | Path, threads: int = 1, out_of_range: str = "warn"
+        cls,
+        path: str | Path,
+        threads: int = 1,
+        out_of_range: str = "warn",
+        registry: str | None = None,
     ) -> "DensityModel":
-        r"""Opens an export folder.
+        r"""Opens an export folder, or a registry's model by name.
 
         Arguments:
-            path: A folder written by ``zoo export --onnx``.
+            path: A folder written by ``zoo export --onnx``, or the name of a registry's model,
+                ``NAME[@VERSION]`` (``"gmm.trn-loop"``), fetched into the cache on first use
+                (:func:`zoo.registry.pull`).
             threads: onnxruntime's intra-op threads per graph; one suits an estimator that
                 runs one model per core.
             out_of_range: What conditions beyond the training range get, one of
                 :data:`OUT_OF_RANGE_POLICIES`; the attribute ``out_of_range_policy``
                 changes it later.
+            registry: The registry a name is looked up in, a folder or an ``http(s)://`` URL
+                [``$ZOO_REGISTRY``, else the repository's ``pretrained/``].
 
         Raises:
-            InputError: The folder, its manifest or a graph is missing or unreadable, a graph
-                is not the one its manifest describes, or the policy is not one of them.
-            ChecksumError: A graph does not match the sha256 in the manifest.
+            InputError: The folder, its manifest or a file is missing or unreadable, a graph
+                is not the one its manifest describes, the policy is not one of them, or a
+                name is not in the registry.
+            ChecksumError: A graph or the weights do not match the sha256 in the manifest.
         """
         if not isinstance(threads, int) or threads < 1:
             raise InputError(f"threads must be a positive integer, got {threads!r}")
@@ -243,25 +344,27 @@ class DensityModel:
                 f"out_of_range must be one of {', '.join(OUT_OF_RANGE_POLICIES)}, "
                 f"got {out_of_range!r}"
             )
-        folder = Path(path)
+        folder = _folder(path, registry)
         manifest = _read_manifest(folder)
+        weights = _read_weights(folder, manifest)
         sessions = {}
         for name, graph in manifest["graphs"].items():
             file = folder / graph["file"]
-            try:
-                data = file.read_bytes()
-            except FileNotFoundError:
-                raise InputError(f"{file} is missing; the export folder is incomplete") from None
-            except OSError as error:
-                raise InputError(f"cannot read {file}: {error.strerror}") from None
+            data = _read_file(file)
             if hashlib.sha256(data).hexdigest() != graph["sha256"]:
                 raise ChecksumError(f"{file} does not match the sha256 in {MANIFEST}")
-            session = _session(data, file, threads)
+            initializers = {
+                tensor: weights[index] for tensor, index in graph.get("initializers", {}).items()
+            }
+            session = _session(data, file, threads, initializers)
             meta = session.get_modelmeta().custom_metadata_map
             if meta.get("graph") != name or meta.get("model_id") != manifest["model_id"]:
                 raise InputError(f"{file} is not the {name} graph of {manifest['model_id']}")
             sessions[name] = session
-        return cls(folder, manifest, sessions, out_of_range)
+        model = cls(folder, manifest, sessions, out_of_range)
+        # The sessions read the weights from these buffers, which must outlive them.
+        model._weights = weights
+        return model
 
     @property
     def graphs(self) -> tuple[str, ...]:

@@ -451,11 +451,13 @@ def summarise(
     }
 
 
-def _load_models(folders: Sequence[Path], estimators: Sequence[str]) -> dict[str, DensityModel]:
+def _load_models(
+    folders: Sequence[str | Path], estimators: Sequence[str]
+) -> dict[str, DensityModel]:
     r"""The models by name (their model ids), each checked to take re-centred surfaces and to
     suit the other per-frame fixes."""
     if not folders:
-        raise InputError("give at least one --model export folder")
+        raise InputError("give at least one --model export folder or registry name")
     models: dict[str, DensityModel] = {}
     for folder in folders:
         model = DensityModel.load(folder)
@@ -494,7 +496,7 @@ def offset_warnings(models: dict[str, DensityModel], radius: float) -> list[str]
 
 def fly(
     recipe: Path,
-    models: Sequence[Path],
+    models: Sequence[str | Path],
     out: Path | None = None,
     settings: FilterSettings | None = None,
     search: FixSearch | None = None,
@@ -505,9 +507,10 @@ def fly(
 
     Arguments:
         recipe: A flight recipe (``flights/*.toml``).
-        models: Export folders of :math:`K = 2` densities of re-centred similarity surfaces,
-            each flown with the matches' surfaces cropped to its own condition side. One
-            trained on smaller offsets than the search radius gets a warning.
+        models: Export folders or registry names (:meth:`DensityModel.load`) of
+            :math:`K = 2` densities of re-centred similarity surfaces, each flown with the
+            matches' surfaces cropped to its own condition side. One trained on smaller
+            offsets than the search radius gets a warning.
         out: The folder for ``flight.json``, ``tracks.png``, ``errors.png`` and ``cdf.png``;
             defaults to ``runs/fly.<flight name>``. Files there are replaced only once the
             whole flight has flown.

@@ -54,7 +54,7 @@ class LearnedMeasurementModel(MeasurementModel):
     Arguments:
         ndim_state: The state's dimension :math:`D`.
         mapping: The state components :meth:`predict` takes, e.g. the position's.
-        density: A :class:`zoo.runtime.DensityModel` or its export folder.
+        density: A :class:`zoo.runtime.DensityModel`, its export folder or a registry name.
         conditions: The measurements' conditions :math:`(L, *C)`, one per measured location.
         predict: The measurement function :data:`Predict`, vectorised over states.
         seed: Seed of :meth:`rvs`'s generator.
@@ -70,7 +70,9 @@ class LearnedMeasurementModel(MeasurementModel):
         >>> posterior = ParticleUpdater(None).update(SingleHypothesis(prediction, detection))
     """
 
-    density: DensityModel = Property(doc="The exported density, or its export folder.")
+    density: DensityModel = Property(
+        doc="The exported density, its export folder, or a registry model's name."
+    )
     conditions: np.ndarray = Property(doc="The measurements' conditions (L, *C).")
     predict: Predict = Property(doc="Mapped states (M, N) to predicted measurements (L, N, K).")
     seed: int | None = Property(default=None, doc="Seed of rvs' generator.")
@@ -97,7 +99,8 @@ class LearnedMeasurementModel(MeasurementModel):
         :math:`m_l` at :math:`h_l(x) = m_l - p`, in camera coordinates of map pixels.
 
         Arguments:
-            density: A :math:`K = 2` density of the matches, or its export folder.
+            density: A :math:`K = 2` density of the matches, its export folder or a registry
+                name.
             conditions: The matches' similarity surfaces :math:`(L, C, C)`.
             landmarks: The landmarks' map positions :math:`m_l` :math:`(L, 2)`.
             ndim_state: The state's dimension.

@@ -43,10 +43,12 @@ from zoo.export.parity import (
     resolve_ties,
     summarise,
 )
-from zoo.export.test_data import TEST_DATA, write_test_data
+from zoo.export.test_data import TEST_DATA, read_test_data, write_test_data
+from zoo.export.weights import WEIGHTS, share_weights
 from zoo.export.wrappers import GraphSpec, graph_specs
 from zoo.files import sha256_file, write_json
 from zoo.models import DensityModel
+from zoo.runtime import READABLE_FORMATS
 
 TEST_ROWS = 8
 r"""Evaluations in each graph's test data set."""
@@ -75,7 +77,7 @@ def _prepare(out: Path) -> Path:
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         manifest = out / MANIFEST
         try:
-            ours = json.loads(manifest.read_text()).get("format") == EXPORT_FORMAT
+            ours = json.loads(manifest.read_text()).get("format") in READABLE_FORMATS
         except (OSError, ValueError, AttributeError):
             ours = False
         if not ours:
@@ -206,6 +208,36 @@ def _export_graph(
     )
 
 
+def _share(folder: Path, graphs: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    r"""Stores the graphs' weights once (:func:`~zoo.export.weights.share_weights`), updates
+    each graph's sha256, size and initializer table, and checks that every rewritten graph
+    gives onnxruntime's outputs of its test data bit for bit; returns the manifest's
+    ``weights`` entry.
+
+    Raises:
+        ParityError: A rewritten graph computes anything else than before.
+    """
+    inputs = {
+        name: read_test_data(folder / graph["test_data"])[0] for name, graph in graphs.items()
+    }
+    before = {
+        name: _session(folder / graph["file"]).run(None, inputs[name])
+        for name, graph in graphs.items()
+    }
+    weights = share_weights(folder, [graph["file"] for graph in graphs.values()])
+    tables = weights.pop("graphs")
+    for name, graph in graphs.items():
+        path = folder / graph["file"]
+        graph.update(sha256=sha256_file(path), bytes=path.stat().st_size)
+        graph["initializers"] = tables[graph["file"]]
+        after = _session(path).run(None, inputs[name])
+        if not all(
+            np.array_equal(a, b, equal_nan=True) for a, b in zip(after, before[name], strict=True)
+        ):
+            raise ParityError(f"{name}.onnx changed when its weights moved to {WEIGHTS}")
+    return weights
+
+
 def export_run(run: Path, out: Path | None = None) -> ExportResult:
     r"""Exports a trained run folder to ONNX graphs and a manifest.
 
@@ -251,7 +283,7 @@ def _export(
             spec.name: _export_graph(model, spec, references[spec.name], partial, entry)
             for spec in graph_specs(model)
         }
-        manifest = {**entry, "graphs": graphs}
+        manifest = {**entry, "weights": _share(partial, graphs), "graphs": graphs}
         write_json(partial / MANIFEST, manifest)
         _install(partial, out)
     except BaseException:

@@ -26,9 +26,8 @@ from rich.table import Table
 import zoo
 from zoo.export.wrappers import GraphSpec, TensorSpec
 from zoo.models import DensityModel
+from zoo.runtime import EXPORT_FORMAT, MANIFEST
 
-EXPORT_FORMAT = "aleatoric-zoo/export/1"
-MANIFEST = "manifest.json"
 
 
 def _version(package: str) -> str | None:

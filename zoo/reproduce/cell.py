@@ -180,6 +180,9 @@ def _same_run(folder: Path, task: CellTask, family: str, config: Any, model_id: 
     r"""Whether a run folder was trained as the cell: family, settings, data and code version."""
     run = json.loads((folder / CONFIG).read_text())
     training = {k: v for k, v in run["training"].items() if k != "rows_outside_bounds_dropped"}
+    # A streamed split records the streams it resolved: one, for a cell's single process.
+    if config.streams is None and training.get("streams") == 1:
+        training["streams"] = None
     hyperparameters = run["hyperparameters"]
     return (
         run["family"] == family

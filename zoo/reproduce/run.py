@@ -50,8 +50,9 @@ class ReproduceResult:
 
 
 def select_cells(table: Table, columns: list[str] | None, rows: list[str] | None) -> list[Cell]:
-    r"""The table's cells of the given columns and rows (a row is picked by its name or its
-    family); all of them by default.
+    r"""The table's cells of the given columns and rows; all of them by default. A row is
+    picked by its name (``gmm`` is that row, not ``gmm-k3``), or by a family that names no row
+    (``ensemble``: every ensemble row).
 
     Raises:
         InputError: A column or row the table does not have.
@@ -65,11 +66,14 @@ def select_cells(table: Table, columns: list[str] | None, rows: list[str] | None
             raise InputError(
                 f"{table.name} has no {what} {', '.join(unknown)}; choose from {', '.join(known)}"
             )
+    names = {cell.name for cell in table.cells}
+    # A row's name picks that row alone; a family that names no row picks its rows.
+    families = {row for row in rows or () if row not in names}
     return [
         cell
         for cell in table.cells
         if (not columns or cell.column in columns)
-        and (not rows or cell.name in rows or cell.family in rows)
+        and (not rows or cell.name in rows or cell.family in families)
     ]
 
 
@@ -106,8 +110,8 @@ def reproduce(
     at a time on one thread each, the longest first. A cell whose folder records the same
     settings, recipe hash and code version is not run again, and an interrupted training
     resumes, so a rerun continues where a run stopped. The table covers every cell of the
-    table that has a record, selected now or before, and keeps the columns of the table
-    already in ``results`` of which ``root`` holds no cell (run on another machine).
+    table that has a record, selected now or before, and keeps the cells of the table
+    already in ``results`` of which ``root`` holds no record (run on another machine).
 
     Arguments:
         name: ``table1`` or ``table2``.
@@ -174,7 +178,7 @@ def reproduce(
             folders.setdefault(task.cell.column, {})[task.cell.name] = task.folder
     result = table_json(table, records, folders)
     json_path, markdown_path = results / f"{name}.json", results / f"{name}.md"
-    _keep_earlier_columns(result, json_path, table)
+    _keep_earlier_cells(result, json_path, table)
     machine = describe_machine()
     result.update(
         machine=machine,
@@ -190,27 +194,52 @@ def reproduce(
     return ReproduceResult(json_path, markdown_path, result)
 
 
-def _keep_earlier_columns(result: dict[str, Any], path: Path, table: Table) -> None:
-    r"""Keeps the columns of the table already written at ``path`` of which this root holds no
-    cell, each with the command and machine that wrote it, so that a column run elsewhere (or
-    before) stays in the table; a column with a cell here is this root's alone."""
+def _keep_earlier_cells(result: dict[str, Any], path: Path, table: Table) -> None:
+    r"""Keeps the cells of the table already written at ``path`` that this root holds no
+    record of, each with the command and machine that wrote it, so that a cell run elsewhere
+    (or before) stays in the table: a whole column, or the rows of a column that this root
+    holds other rows of. A cell with a record here is this root's alone."""
     if not path.is_file():
         return
     earlier = json.loads(path.read_text())
     if earlier.get("quick") or earlier.get("table") != table.name:
         return
+    by = {"command": earlier.get("command"), "machine": earlier.get("machine")}
     merged = {}
     for column in table.columns:
-        if column in result["columns"]:
-            merged[column] = result["columns"][column]
-        elif column in earlier.get("columns", {}):
-            kept = earlier["columns"][column]
-            kept.setdefault(
-                "written_by",
-                {"command": earlier.get("command"), "machine": earlier.get("machine")},
-            )
-            merged[column] = kept
+        now, before = result["columns"].get(column), earlier.get("columns", {}).get(column)
+        if now is None and before is not None:
+            before.setdefault("written_by", by)
+            merged[column] = before
+        elif now is not None:
+            merged[column] = now
+            if before is not None:
+                now["rows"] = _merged_rows(table, column, now["rows"], before, by)
     result["columns"] = merged
+
+
+def _merged_rows(
+    table: Table,
+    column: str,
+    rows: list[dict[str, Any]],
+    before: dict[str, Any],
+    by: dict[str, Any],
+) -> list[dict[str, Any]]:
+    r"""This run's rows of a column and the earlier rows of cells it has no record of, in the
+    table's order; each earlier row says who wrote it."""
+    ours = {row["name"]: row for row in rows}
+    theirs = {row["name"]: row for row in before.get("rows", ())}
+    merged = []
+    for cell in table.cells:
+        if cell.column != column:
+            continue
+        if cell.name in ours:
+            merged.append(ours[cell.name])
+        elif cell.name in theirs:
+            row = theirs[cell.name]
+            row.setdefault("written_by", before.get("written_by", by))
+            merged.append(row)
+    return merged
 
 
 def _calibration_figures(result: dict[str, Any], results: Path) -> dict[str, str]:

@@ -177,15 +177,31 @@ def _overview(result: dict[str, Any]) -> list[str]:
     return [*lines, ""]
 
 
+def _name(row: dict[str, Any]) -> str:
+    r"""A row's name, marked † where the row is kept from an earlier table."""
+    return f"{row['name']} †" if "written_by" in row else row["name"]
+
+
+def _written_by(by: dict[str, Any]) -> str:
+    machine = by.get("machine") or {}
+    return f"`{by.get('command')}` on {machine.get('cpu', 'an unrecorded machine')}"
+
+
 def _column(column: str, data: dict[str, Any], table: str) -> list[str]:
     rows, lines = data["rows"], [f"## {column}", ""]
     if "written_by" in data:
-        by = data["written_by"]
-        machine = by.get("machine") or {}
         lines += [
-            f"Kept from the table written by `{by.get('command')}` on "
-            f"{machine.get('cpu', 'an unrecorded machine')}: this run's cells folder holds "
-            "none of this column's cells.",
+            f"Kept from the table written by {_written_by(data['written_by'])}: this run's "
+            "cells folder holds none of this column's cells.",
+            "",
+        ]
+    kept = list(
+        dict.fromkeys(_written_by(row["written_by"]) for row in rows if "written_by" in row)
+    )
+    if kept and "written_by" not in data:
+        lines += [
+            f"Rows marked † are kept from the table written by {' and '.join(kept)}: this "
+            "run's cells folder holds no record of them.",
             "",
         ]
     if table == "table1":
@@ -202,7 +218,7 @@ def _column(column: str, data: dict[str, Any], table: str) -> list[str]:
         for row in rows:
             paper = row["paper"]
             lines.append(
-                f"| {row['name']} | {_value(row['nll'], row['nll_se'], 4)} "
+                f"| {_name(row)} | {_value(row['nll'], row['nll_se'], 4)} "
                 f"| {_value(row['gap'], row['gap_se'], 4)} "
                 f"| {_value(row['hellinger'], row['hellinger_se'])} | {_value(paper['nll'])} "
                 f"| {_value(paper['gap'])} | {_value(paper['hellinger'])} | {row['epochs']} "
@@ -227,7 +243,7 @@ def _column(column: str, data: dict[str, Any], table: str) -> list[str]:
         below = row.get("below_baseline")
         below = "—" if row["name"] == BASELINE else _value(below, row.get("below_baseline_se"))
         cells = [
-            row["name"],
+            _name(row),
             _value(row["nll"], row["nll_se"]),
             below,
             f"{row['out_of_bounds_fraction']:.2%}",
