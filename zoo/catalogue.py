@@ -146,25 +146,23 @@ def registry_table(where: str, rows: list[dict[str, Any]]) -> Any:
     from rich.table import Table
 
     table = Table(title=f"{len(rows)} models in {where}")
-    columns = ("model", "version", "family", "dataset", "test NLL", "log_prob µs", "MB", "cached")
-    for column in columns:
-        numeric = column in ("test NLL", "log_prob µs", "MB")
-        # A name is read to be typed: whole on one line, the other columns fold around it.
-        table.add_column(
-            column,
-            justify="right" if numeric else "left",
-            overflow="fold",
-            no_wrap=column == "model",
-        )
+    # A name is read to be typed: whole on one line, the other columns fold around it.
+    table.add_column("model", no_wrap=True)
+    for column in ("K", "condition", "NLL", "µs", "MB", "cached"):
+        numeric = column in ("K", "NLL", "µs", "MB")
+        table.add_column(column, justify="right" if numeric else "left", overflow="fold")
     for row in rows:
         table.add_row(
-            row["model_id"],
-            row["version"],
-            row.get("family") or "",
-            row.get("dataset") or "",
-            f"{row['nll']:.4f}" if row.get("nll") is not None else "",
-            f"{row['log_prob_us']:.1f}" if row.get("log_prob_us") is not None else "",
-            f"{row['bytes'] / 1e6:.2f}" if row.get("bytes") else "",
+            f"{row['model_id']}@{row['version']}",
+            str(row.get("K", "")),
+            "×".join(map(str, row.get("condition_shape", ()))),
+            f"{row['nll']:.3f}" if row.get("nll") is not None else "",
+            f"{row['log_prob_us']:.0f}" if row.get("log_prob_us") is not None else "",
+            f"{row['bytes'] / 1e6:.1f}" if row.get("bytes") else "",
             ", ".join(row["cached"]) or "no",
         )
+    table.caption = (
+        "model: family.dataset@version; NLL: test NLL (nats) from its card; µs: batch-1 "
+        "log_prob from its bench.json"
+    )
     return table

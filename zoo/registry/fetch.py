@@ -13,15 +13,16 @@ References:
 
 __all__ = ["CACHE_VARIABLE", "ENTRY", "cache_root", "cached_versions", "pull", "verify_folder"]
 
-import hashlib
 import json
 import os
+import re
 import shutil
 import warnings
 from pathlib import Path
 from typing import Any
 
 from zoo.errors import ChecksumError, InputError
+from zoo.files import sha256_file
 from zoo.registry.index import (
     RegistryUnreachable,
     default_registry,
@@ -52,16 +53,13 @@ def cached_versions(name: str, cache: Path | None = None) -> list[str]:
     folder = (cache or cache_root()) / name
     if not folder.is_dir():
         return []
-    found = [v.name for v in folder.iterdir() if (v / ENTRY).is_file()]
+    # Partial and replaced folders are hidden: only whole fetches of a version count.
+    found = [
+        v.name
+        for v in folder.iterdir()
+        if re.fullmatch(r"\d+\.\d+\.\d+", v.name) and (v / ENTRY).is_file()
+    ]
     return sorted(found, key=version_key)
-
-
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as file:
-        for block in iter(lambda: file.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def verify_folder(folder: Path, files: dict[str, dict[str, Any]]) -> str | None:
@@ -69,7 +67,7 @@ def verify_folder(folder: Path, files: dict[str, dict[str, Any]]) -> str | None:
     ``None``."""
     for path, file in files.items():
         local = folder / path
-        if not local.is_file() or _sha256(local) != file["sha256"]:
+        if not local.is_file() or sha256_file(local) != file["sha256"]:
             return path
     return None
 
@@ -119,8 +117,11 @@ def pull(
 
 def _checked(folder: Path, label: str) -> Path:
     r"""A cached model's folder, after checking its files against the entry it was fetched by."""
-    entry = json.loads((folder / ENTRY).read_text())
-    bad = verify_folder(folder, entry["files"])
+    try:
+        entry = json.loads((folder / ENTRY).read_text())
+        bad = verify_folder(folder, entry["files"])
+    except (OSError, ValueError, KeyError, TypeError):
+        bad = ENTRY
     if bad is not None:
         raise ChecksumError(
             f"the cached copy of {label} is damaged ({bad} does not match its sha256); "
@@ -165,7 +166,7 @@ def _fetch_file(where: str, relative: str, file: dict[str, Any], target: Path) -
         shutil.copyfile(source, temporary)
     except FileNotFoundError:
         raise InputError(f"registry {where} lists {relative} but does not hold it") from None
-    if _sha256(temporary) != file["sha256"]:
+    if sha256_file(temporary) != file["sha256"]:
         raise ChecksumError(
             f"{relative} in registry {where} does not match its sha256 in the index: refused"
         )

@@ -1,0 +1,2 @@
+B
+backgroundJ P;4>P;4>P;4>P;4>P;4>P;4>P;4>P;4>
