@@ -1,8 +1,10 @@
 r"""A torch-free runtime for exported models: numpy and onnxruntime, for estimators to embed.
 
-:meth:`DensityModel.load` opens an export folder written by ``zoo export --onnx``: it checks the
-manifest, the sha256 of every graph against it and each graph's own metadata, and keeps one
-long-lived :class:`onnxruntime.InferenceSession` per graph. Inputs are validated (shape,
+:meth:`DensityModel.load` opens an export folder written by ``zoo export --onnx``, or a
+registry's model by name (:mod:`zoo.registry`): it checks the manifest, the sha256 of every
+graph and of ``weights.bin`` against it and each graph's own metadata, and keeps one long-lived
+:class:`onnxruntime.InferenceSession` per graph, all of them reading the one copy of the
+weights. Inputs are validated (shape,
 float32, finiteness) before they reach a graph, with one clear :class:`~zoo.errors.InputError`.
 
 Sampling draws the family's noise with numpy and feeds it to ``sample.onnx``: the runtime's
@@ -59,8 +61,8 @@ class OutOfRangeWarning(UserWarning):
 
 
 EXPORT_FORMAT = "aleatoric-zoo/export/2"
-r"""The format of the exports this version writes: format 1 with the weights stored once, in
-``weights.bin``, for every graph (:mod:`zoo.export.weights`)."""
+r"""The format of the exports this version writes: every graph references one copy of the
+weights, ``weights.bin`` (:mod:`zoo.export.weights`)."""
 READABLE_FORMATS = ("aleatoric-zoo/export/1", EXPORT_FORMAT)
 r"""The formats :meth:`DensityModel.load` opens: format 1's graphs each hold their weights."""
 MANIFEST = "manifest.json"
