@@ -28,6 +28,9 @@ import numpy as np
 IMAGE_FEATURES = ("mean", "std", "min", "max")
 r"""The summary features of an image condition, over its pixels."""
 
+_UNIT_ROUNDOFF = 2.0**-24
+r"""float32's unit roundoff."""
+
 MARGIN = 0.25
 r"""Widths of a feature's training range beyond it before a condition is flagged: held-out
 conditions of the training distribution fall just outside a sample's extremes now and then,
@@ -127,9 +130,77 @@ class ConditionRange:
         beyond[~np.isfinite(features)] = np.inf
         return np.maximum(beyond.max(axis=1), 0.0)
 
+    def surely_inside(self, x: np.ndarray) -> bool:
+        r"""Whether every condition of ``x`` :math:`(B, *C)`, float32, is certainly not
+        flagged: a conservative test at a fraction of :meth:`excess`'s cost, for the
+        estimator's loop. It is never true where :meth:`excess` exceeds :data:`MARGIN` or a
+        value is not finite; where it is false, :meth:`excess` decides.
+
+        Vector conditions are compared with their flagging bounds, rounded inwards to float32.
+        An image's mean and mean square are float32 dot products, whose rounding error is at
+        most :math:`n u \max |x|` (and :math:`n u \max x^2`) for :math:`n` pixels and unit
+        roundoff :math:`u`: its features pass only if they lie inside by that much.
+        """
+        if not self.image:
+            return bool((x >= self._inside_lower).all() and (x <= self._inside_upper).all())
+        pixels = x.reshape(len(x), -1)
+        if len(pixels) != 1:
+            return bool(self.excess(x).max() <= MARGIN)
+        flat = pixels[0]
+        low, high = float(flat.min()), float(flat.max())
+        lower, upper = self._inside_lower, self._inside_upper
+        # The exact features first; comparisons of NaN are false: a NaN pixel fails them. Past
+        # them the pixels are bounded, and their sums cannot overflow.
+        if not (lower[2] <= low <= upper[2] and lower[3] <= high <= upper[3]):
+            return False
+        size = flat.size
+        bound = max(-low, high)
+        mean = float(flat @ self._ones(size)) / size
+        square = float(flat @ flat) / size
+        # Rounding bounds of the sums, and what they allow the variance.
+        mean_error = size * _UNIT_ROUNDOFF * bound
+        variance_error = 3 * size * _UNIT_ROUNDOFF * bound * bound
+        variance = square - mean * mean
+        std_low = np.sqrt(max(variance - variance_error, 0.0))
+        std_high = np.sqrt(max(variance + variance_error, 0.0))
+        return bool(
+            lower[0] <= mean - mean_error
+            and mean + mean_error <= upper[0]
+            and lower[1] <= std_low
+            and std_high <= upper[1]
+        )
+
+    def _ones(self, size: int) -> np.ndarray:
+        ones = self._cache.get(size)
+        if ones is None:
+            ones = self._cache[size] = np.ones(size, dtype=np.float32)
+        return ones
+
     def __post_init__(self) -> None:
         lower, upper = np.asarray(self.lower, np.float64), np.asarray(self.upper, np.float64)
         # A feature that never varied is scaled by the size of its value instead.
         scale = np.where(upper > lower, upper - lower, np.maximum(np.abs(upper), 1.0))
-        for name, value in (("_lower", lower), ("_upper", upper), ("_scale", scale)):
+        # The flagging bounds, a little inside (so that float64 rounding of the excess cannot
+        # flag what this passes), in float32 rounded towards the inside.
+        slack = MARGIN * scale * (1 - 1e-9)
+        inside_lower = (lower - slack).astype(np.float32)
+        inside_upper = (upper + slack).astype(np.float32)
+        inside_lower = np.where(
+            inside_lower < lower - slack,
+            np.nextafter(inside_lower, np.float32(np.inf)),
+            inside_lower,
+        )
+        inside_upper = np.where(
+            inside_upper > upper + slack,
+            np.nextafter(inside_upper, np.float32(-np.inf)),
+            inside_upper,
+        )
+        for name, value in (
+            ("_lower", lower),
+            ("_upper", upper),
+            ("_scale", scale),
+            ("_inside_lower", inside_lower if not self.image else lower - slack),
+            ("_inside_upper", inside_upper if not self.image else upper + slack),
+            ("_cache", {}),
+        ):
             object.__setattr__(self, name, value)

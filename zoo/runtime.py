@@ -35,6 +35,7 @@ __all__ = [
 
 import hashlib
 import json
+import threading
 import time
 import warnings
 from collections.abc import Callable, Sequence
@@ -44,6 +45,7 @@ from typing import Any
 import numpy as np
 import onnxruntime as ort
 
+from zoo.binding import BOUND_ELEMENTS, BoundCall
 from zoo.condition_range import MARGIN, ConditionRange
 from zoo.errors import ChecksumError, InputError
 
@@ -69,6 +71,22 @@ MANIFEST = "manifest.json"
 _WEIGHT_DTYPES = ("float32", "float64", "int64", "int32", "bool")
 _GRAPH_KEYS = ("file", "sha256", "inputs", "outputs")
 _MODEL_KEYS = ("format", "model_id", "family", "K", "condition_shape", "bounds", "graphs")
+_FLOAT32 = np.dtype(np.float32)
+_CONDITIONED = ("condition", "residual")
+_BOUND_GRAPHS = {
+    "log_prob": _CONDITIONED,
+    "grid_log_prob": _CONDITIONED,
+    "set_log_prob": _CONDITIONED,
+    "member_log_prob": _CONDITIONED,
+    "encoded_set_log_prob": ("features", "residual"),
+    "encode": ("condition",),
+    "params": ("condition",),
+    "bin_probs": ("condition",),
+}
+r"""The graphs whose repeated small calls go through bound buffers (:mod:`zoo.binding`),
+with their inputs in the order the methods pass them."""
+_BOUND_SHAPES = 8
+r"""The input shapes a thread keeps bound per graph: an estimator repeats a few."""
 
 
 def check_manifest(manifest: Any, where: str = MANIFEST) -> None:
@@ -310,6 +328,15 @@ class DensityModel:
             name: [output.name for output in session.get_outputs()]
             for name, session in sessions.items()
         }
+        self._inputs = {
+            name: [node.name for node in session.get_inputs()]
+            for name, session in sessions.items()
+        }
+        self._bindable = {
+            name for name in sessions if _BOUND_GRAPHS.get(name) == tuple(self._inputs[name])
+        }
+        # Each thread's bound calls, per graph and input shapes: buffers are never shared.
+        self._bound = threading.local()
 
     @classmethod
     def load(
@@ -461,13 +488,66 @@ class DensityModel:
         return session
 
     def _run(self, graph: str, feed: dict[str, np.ndarray]) -> list[np.ndarray]:
-        return self._session(graph).run(self._outputs[graph], feed)
+        session = self._session(graph)
+        outputs = session.run(self._outputs[graph], feed)
+        if graph in self._bindable:
+            self._bind(graph, session, [feed[name] for name in self._inputs[graph]], outputs)
+        return outputs
+
+    # The fast path: a call with the shapes of an earlier checked call of this thread.
+
+    def _bind(
+        self,
+        graph: str,
+        session: ort.InferenceSession,
+        arrays: list[np.ndarray],
+        outputs: list[np.ndarray],
+    ) -> None:
+        r"""Keeps a bound call for the shapes of checked inputs ``arrays``, if they are small
+        and the thread has room for them."""
+        if sum(array.size for array in arrays) > BOUND_ELEMENTS:
+            return
+        calls = self._bound.__dict__.setdefault(graph, {})
+        shapes = tuple(array.shape for array in arrays)
+        if shapes not in calls and len(calls) < _BOUND_SHAPES:
+            calls[shapes] = BoundCall(
+                session, self._inputs[graph], arrays, self._outputs[graph], outputs
+            )
+
+    def _fast(self, graph: str, *arrays: Any) -> list[np.ndarray] | None:
+        r"""The outputs of ``graph`` on ``arrays`` through its bound call, or ``None`` where
+        the checked path must decide: inputs that are not float32 arrays of bound shapes, a
+        value that is not finite, or a condition not surely inside the training range (whose
+        check the policy asks for)."""
+        calls = self._bound.__dict__.get(graph)
+        if calls is None:
+            return None
+        for array in arrays:
+            if type(array) is not np.ndarray or array.dtype != _FLOAT32:
+                return None
+        call = calls.get(tuple(array.shape for array in arrays))
+        if call is None or not call.load(arrays):
+            return None
+        if (
+            self.condition_range is not None
+            and self._inputs[graph][0] == "condition"
+            and (
+                self.out_of_range_policy == "raise"
+                or (self.out_of_range_policy == "warn" and not self._warned)
+            )
+            and not self.condition_range.surely_inside(call.inputs[0])
+        ):
+            return None
+        return call.run()
 
     # The interface.
 
     def log_prob(self, x: Any, eps: Any) -> np.ndarray:
         r"""Log densities :math:`(B,)` of residuals ``eps`` :math:`(B, K)` given conditions
         ``x`` :math:`(B, *C)`; :math:`-\infty` outside the support."""
+        fast = self._fast("log_prob", x, eps)
+        if fast is not None:
+            return fast[0]
         x = self._condition(x)
         return self._run("log_prob", {"condition": x, "residual": self._residual(eps, len(x))})[0]
 
@@ -475,6 +555,9 @@ class DensityModel:
         r"""Log densities :math:`(B, G)` of every residual of ``eps`` :math:`(G, K)` under every
         condition of ``x`` :math:`(B, *C)`, each condition encoded once: the particles of a
         filter against one measurement, or every pixel of a similarity surface."""
+        fast = self._fast("grid_log_prob", x, eps)
+        if fast is not None:
+            return fast[0]
         x = self._condition(x)
         eps = self._residual(eps, None)
         return self._run("grid_log_prob", {"condition": x, "residual": eps})[0]
@@ -483,6 +566,9 @@ class DensityModel:
         r"""Log densities :math:`(B, G)` of each condition's own residuals: conditions ``x``
         :math:`(B, *C)`, residuals ``eps`` :math:`(B, G, K)`, each condition encoded once: a
         frame's landmark surfaces, each against every position hypothesis of a filter."""
+        fast = self._fast("set_log_prob", x, eps)
+        if fast is not None:
+            return fast[0]
         x = self._condition(x)
         eps = self._residual_sets(eps, len(x))
         return self._run("set_log_prob", {"condition": x, "residual": eps})[0]
@@ -490,12 +576,18 @@ class DensityModel:
     def encode(self, x: Any) -> np.ndarray:
         r"""The features :math:`(B, F)` of conditions :math:`(B, *C)` that
         :meth:`encoded_set_log_prob` takes: encode a frame's surfaces once, score them often."""
+        fast = self._fast("encode", x)
+        if fast is not None:
+            return fast[0]
         return self._run("encode", {"condition": self._condition(x)})[0]
 
     def encoded_set_log_prob(self, features: Any, eps: Any) -> np.ndarray:
         r""":meth:`set_log_prob` from the features of :meth:`encode` :math:`(B, F)` and each
         condition's own residuals :math:`(B, G, K)`; returns :math:`(B, G)`."""
         graph = "encoded_set_log_prob"
+        fast = self._fast(graph, features, eps)
+        if fast is not None:
+            return fast[0]
         # The width of the features its input takes.
         width = self._session(graph).get_inputs()[0].shape[1]
         features = self._array(features, "features", (width,))
@@ -582,12 +674,17 @@ class DensityModel:
         ``diagonal`` (:math:`d`, with :math:`\Sigma = L \operatorname{diag}(d) L^\top`)
         :math:`(B, N, K)`; the MV-SGED mixture ``weight``, ``loc``, ``scale``, ``skew``,
         ``kurtosis`` and ``rotation``, the arguments of :class:`zoo.sim.MMSGED`."""
-        outputs = self._run("params", {"condition": self._condition(x)})
+        outputs = self._fast("params", x)
+        if outputs is None:
+            outputs = self._run("params", {"condition": self._condition(x)})
         names = [output["name"] for output in self.manifest["graphs"]["params"]["outputs"]]
         return dict(zip(names, outputs, strict=True))
 
     def member_log_prob(self, x: Any, eps: Any) -> np.ndarray:
         r"""An ensemble's members' log densities :math:`(B, M)` of residuals :math:`(B, K)`."""
+        fast = self._fast("member_log_prob", x, eps)
+        if fast is not None:
+            return fast[0]
         x = self._condition(x)
         graph = "member_log_prob"
         return self._run(graph, {"condition": x, "residual": self._residual(eps, len(x))})[0]
@@ -618,6 +715,9 @@ class DensityModel:
     def bin_probs(self, x: Any) -> np.ndarray:
         r"""The discretized family's bin probabilities :math:`(B, N, \dots, N)` over the
         bounds, row-major."""
+        fast = self._fast("bin_probs", x)
+        if fast is not None:
+            return fast[0]
         return self._run("bin_probs", {"condition": self._condition(x)})[0]
 
 

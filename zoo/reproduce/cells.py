@@ -383,6 +383,14 @@ _TRN = (
     ),
     Cell(
         "trn-synthetic",
+        "flow-loop",
+        "flow",
+        {"max_epochs": 12},
+        {"width": 128, "depth": 3, "transforms": 4, "hidden": 64},
+        note="sized for the loop: 4 couplings of 64",
+    ),
+    Cell(
+        "trn-synthetic",
         "sged-mixture",
         "sged-mixture",
         {"max_epochs": 40},
