@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from safetensors.torch import save_file
@@ -221,3 +222,36 @@ def test_safetensors_header_lengths_are_not_mistaken_for_pickles(tmp_path):
     torch.save({"weight": torch.ones(2)}, path, _use_new_zipfile_serialization=False)
     with pytest.raises(InputError, match="pickle"):
         _load_tensors(path)
+
+
+@pytest.mark.parametrize("pooled", [False, True])
+def test_split_statistics_by_blocks_equal_numpys(monkeypatch, pooled):
+    import zoo.models.base as base
+
+    monkeypatch.setattr(base, "BLOCK_VALUES", 50)
+    rng = np.random.default_rng(0)
+    rows = rng.normal(3.0, 2.0, (1001, 3, 4)) if pooled else rng.normal(3.0, 2.0, (1001, 7))
+    rows = rows.astype(np.float32)
+    mean, std = base.mean_std(rows, pooled=pooled)
+    axes = None if pooled else 0
+    want = rows.astype(np.float64)
+    np.testing.assert_allclose(mean, np.atleast_1d(want.mean(axis=axes)), rtol=1e-12)
+    np.testing.assert_allclose(std, np.atleast_1d(want.std(axis=axes)), rtol=1e-12)
+
+
+def test_rows_outside_the_bounds_are_dropped_in_place_and_in_order(monkeypatch):
+    import zoo.models.base as base
+    from zoo.models import DataSpec
+    from zoo.train import _keep_inside
+
+    monkeypatch.setattr(base, "BLOCK_VALUES", 12)
+    rng = np.random.default_rng(1)
+    condition = rng.normal(size=(500, 2, 3)).astype(np.float32)
+    residual = rng.uniform(-6, 6, (500, 2)).astype(np.float32)
+    spec = DataSpec(K=2, condition_shape=(2, 3), lower=(-4.0, -4.0), upper=(4.0, 4.0))
+    inside = np.all(np.abs(residual) <= 4, axis=1)
+    want = condition[inside].copy(), residual[inside].copy()
+    kept = _keep_inside(condition, residual, spec)
+    assert kept == inside.sum() < 500
+    np.testing.assert_array_equal(condition[:kept], want[0])
+    np.testing.assert_array_equal(residual[:kept], want[1])

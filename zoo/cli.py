@@ -260,13 +260,21 @@ def bench_command(
     threads: Annotated[int, typer.Option(help="Threads of onnxruntime and of torch.")] = 1,
     torch: Annotated[bool, typer.Option(help="Time torch eager too, if the run is here.")] = True,
     seconds: Annotated[float, typer.Option(help="Seconds per measurement.")] = 0.5,
+    threads_sweep: Annotated[
+        bool,
+        typer.Option("--threads-sweep", help="Also time one model shared by 1, 2 and 4 threads."),
+    ] = False,
 ) -> None:
-    r"""Time every graph: onnxruntime against torch eager, batch 1 and 1,024, a TRN frame."""
-    from zoo.bench import bench, bench_table
+    r"""Time every graph: the runtime against the bare session and torch eager, batch 1 and
+    1,024, the floor, a TRN frame and the loaded model's memory."""
+    from zoo.bench import bench, bench_table, thread_sweep, thread_table
     from zoo.files import write_json
 
     results = bench(export, threads=threads, torch_eager=torch, seconds=seconds)
     console.print(bench_table(results))
+    if threads_sweep:
+        results["threads_sweep"] = thread_sweep(export, seconds=2 * seconds)
+        console.print(thread_table(results["threads_sweep"]))
     # A pulled model's folder is the cache's, checked against its sha256: never written to.
     local = Path(export).is_dir()
     default = Path(export) / "bench.json" if local else Path("runs/bench") / f"{export}.json"

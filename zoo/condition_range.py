@@ -29,6 +29,8 @@ IMAGE_FEATURES = ("mean", "std", "min", "max")
 r"""The summary features of an image condition, over its pixels."""
 
 _UNIT_ROUNDOFF = 2.0**-24
+_FEW = 64
+r"""Up to this many values, vector conditions are compared on Python floats."""
 r"""float32's unit roundoff."""
 
 MARGIN = 0.25
@@ -142,6 +144,15 @@ class ConditionRange:
         roundoff :math:`u`: its features pass only if they lie inside by that much.
         """
         if not self.image:
+            if x.size <= _FEW:
+                # On Python floats: a numpy call between two runs of a session slows the next.
+                values = x.reshape(len(x), -1).tolist()
+                lower, upper = self._inside_bounds
+                return all(
+                    low <= value <= high
+                    for row in values
+                    for low, value, high in zip(lower, row, upper, strict=True)
+                )
             return bool((x >= self._inside_lower).all() and (x <= self._inside_upper).all())
         pixels = x.reshape(len(x), -1)
         if len(pixels) != 1:
@@ -201,6 +212,7 @@ class ConditionRange:
             ("_scale", scale),
             ("_inside_lower", inside_lower if not self.image else lower - slack),
             ("_inside_upper", inside_upper if not self.image else upper + slack),
+            ("_inside_bounds", (inside_lower.tolist(), inside_upper.tolist())),
             ("_cache", {}),
         ):
             object.__setattr__(self, name, value)

@@ -508,25 +508,30 @@ class DensityModel:
         if sum(array.size for array in arrays) > BOUND_ELEMENTS:
             return
         calls = self._bound.__dict__.setdefault(graph, {})
-        shapes = tuple(array.shape for array in arrays)
+        # Keyed as _fast looks them up: the shape of a single input, else the pair.
+        shapes = arrays[0].shape if len(arrays) == 1 else tuple(array.shape for array in arrays)
         if shapes not in calls and len(calls) < _BOUND_SHAPES:
             calls[shapes] = BoundCall(
                 session, self._inputs[graph], arrays, self._outputs[graph], outputs
             )
 
-    def _fast(self, graph: str, *arrays: Any) -> list[np.ndarray] | None:
-        r"""The outputs of ``graph`` on ``arrays`` through its bound call, or ``None`` where
-        the checked path must decide: inputs that are not float32 arrays of bound shapes, a
-        value that is not finite, or a condition not surely inside the training range (whose
-        check the policy asks for)."""
+    def _fast(self, graph: str, first: Any, second: Any = None) -> list[np.ndarray] | None:
+        r"""The outputs of ``graph`` on its one or two inputs through its bound call, or
+        ``None`` where the checked path must decide: inputs that are not float32 arrays of
+        bound shapes, a value that is not finite, or a condition not surely inside the
+        training range (whose check the policy asks for)."""
         calls = self._bound.__dict__.get(graph)
-        if calls is None:
+        if (
+            calls is None
+            or type(first) is not np.ndarray
+            or first.dtype != _FLOAT32
+            or (
+                second is not None and (type(second) is not np.ndarray or second.dtype != _FLOAT32)
+            )
+        ):
             return None
-        for array in arrays:
-            if type(array) is not np.ndarray or array.dtype != _FLOAT32:
-                return None
-        call = calls.get(tuple(array.shape for array in arrays))
-        if call is None or not call.load(arrays):
+        call = calls.get(first.shape if second is None else (first.shape, second.shape))
+        if call is None or not call.load(first, second):
             return None
         if (
             self.condition_range is not None
@@ -535,7 +540,7 @@ class DensityModel:
                 self.out_of_range_policy == "raise"
                 or (self.out_of_range_policy == "warn" and not self._warned)
             )
-            and not self.condition_range.surely_inside(call.inputs[0])
+            and not self.condition_range.surely_inside(call.first)
         ):
             return None
         return call.run()

@@ -44,6 +44,7 @@ from zoo.errors import InputError
 from zoo.files import sha256_file
 from zoo.interrupt import Interrupted, deferred_signals
 from zoo.models import DataSpec, DensityModel, family_class
+from zoo.models.base import block_rows
 from zoo.train_input import MemoryRows, StreamedRows, split_bytes, split_files
 
 Rows = MemoryRows | StreamedRows
@@ -140,10 +141,23 @@ def _load_split(data: Dataset, split: str, model: DensityModel) -> tuple[Tensor,
     condition, residual = arrays["condition"], arrays["residual"]
     dropped = 0
     if model.bounded:
-        keep = _inside(residual, model.spec)
-        dropped = int((~keep).sum())
-        condition, residual = condition[keep], residual[keep]
+        kept = _keep_inside(condition, residual, model.spec)
+        dropped = len(residual) - kept
+        condition, residual = condition[:kept], residual[:kept]
     return torch.from_numpy(condition), torch.from_numpy(residual), dropped
+
+
+def _keep_inside(condition: np.ndarray, residual: np.ndarray, spec: DataSpec) -> int:
+    r"""Moves the rows whose residuals lie inside the bounds to the front of the arrays, in
+    order, block by block rather than by a copy of the split; returns how many there are."""
+    kept, step = 0, block_rows(condition)
+    for start in range(0, len(residual), step):
+        block = slice(start, start + step)
+        inside = np.flatnonzero(_inside(residual[block], spec)) + start
+        condition[kept : kept + len(inside)] = condition[inside]
+        residual[kept : kept + len(inside)] = residual[inside]
+        kept += len(inside)
+    return kept
 
 
 def _sum_over_processes(array: np.ndarray) -> np.ndarray:

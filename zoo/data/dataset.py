@@ -170,8 +170,18 @@ class Split:
     def load(self, truth: bool = False, labels: bool = False) -> dict[str, np.ndarray]:
         r"""The whole split as arrays: ``condition``, ``residual`` and, with ``truth``, the
         ``truth/`` arrays, with ``labels`` the ``labels/`` arrays, under their own names."""
-        batches = list(self.batches(truth=truth, labels=labels))
-        return {key: np.concatenate([b[key] for b in batches]) for key in batches[0]}
+        # Each shard is copied into arrays of the whole split as it is read: the split's bytes
+        # once, plus a shard's.
+        arrays: dict[str, np.ndarray] = {}
+        start = 0
+        for batch in self.batches(truth=truth, labels=labels):
+            rows = len(batch["residual"])
+            for key, value in batch.items():
+                if key not in arrays:
+                    arrays[key] = np.empty((len(self), *value.shape[1:]), dtype=value.dtype)
+                arrays[key][start : start + rows] = value
+            start += rows
+        return arrays
 
     def batches(
         self, truth: bool = False, labels: bool = False

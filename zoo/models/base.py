@@ -11,7 +11,7 @@ so that the randomness can be an input of an exported graph.
 __all__ = ["DataSpec", "DensityModel"]
 
 import math
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -55,6 +55,32 @@ class DataSpec:
         return len(self.condition_shape) == 2
 
 
+BLOCK_VALUES = 1 << 22
+r"""Values of a block of rows that statistics of a split convert to float64 at a time (32 MB)."""
+
+
+def block_rows(array: np.ndarray) -> int:
+    r"""The rows of ``array`` in a block of :data:`BLOCK_VALUES` values (at least one)."""
+    return max(1, BLOCK_VALUES // max(1, int(np.prod(array.shape[1:]))))
+
+
+def mean_std(array: np.ndarray, pooled: bool) -> tuple[np.ndarray, np.ndarray]:
+    r"""The mean and (population) standard deviation of rows ``array`` :math:`(N, ...)` per
+    column, or of all its values if ``pooled``, as float64 arrays of at least one value: two
+    passes in float64, a block of rows at a time."""
+    step = block_rows(array)
+    axes = tuple(range(array.ndim)) if pooled else 0
+    count = array.size if pooled else len(array)
+
+    def blocks() -> Iterator[np.ndarray]:
+        for start in range(0, len(array), step):
+            yield np.asarray(array[start : start + step], dtype=np.float64)
+
+    mean = sum(block.sum(axis=axes) for block in blocks()) / count
+    squares = sum(np.square(block - mean).sum(axis=axes) for block in blocks())
+    return np.atleast_1d(mean), np.atleast_1d(np.sqrt(squares / count))
+
+
 class DensityModel(nn.Module):
     r"""A conditional density :math:`p(\epsilon \mid x)` over :math:`\mathbb{R}^K`.
 
@@ -95,15 +121,10 @@ class DensityModel(nn.Module):
         return {"width": self.width, "depth": self.depth}
 
     def set_normalisation(self, condition: np.ndarray, residual: np.ndarray) -> None:
-        r"""Sets the standardisation statistics from training data (raw units)."""
-        condition = np.asarray(condition, dtype=np.float64)
-        residual = np.asarray(residual, dtype=np.float64)
-        axes = tuple(range(condition.ndim)) if self.spec.is_image else 0
+        r"""Sets the standardisation statistics from training data (raw units), in float64
+        block by block (:func:`mean_std`), never holding a float64 copy of the split."""
         self.set_standardisation(
-            np.atleast_1d(condition.mean(axis=axes)),
-            np.atleast_1d(condition.std(axis=axes)),
-            residual.mean(axis=0),
-            residual.std(axis=0),
+            *mean_std(condition, pooled=self.spec.is_image), *mean_std(residual, pooled=False)
         )
 
     def set_standardisation(

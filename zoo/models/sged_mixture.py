@@ -153,9 +153,14 @@ class SGEDMixture(BackgroundMixture):
             lower + (upper - lower) * torch.sigmoid(shape.squeeze(-1)),
         )
 
+    def log_prob(self, x: Tensor, eps: Tensor) -> Tensor:
+        return self._log_density(*self.mixture(x), eps.unsqueeze(1)).squeeze(1)
+
+    def grid_log_prob(self, x: Tensor, eps: Tensor) -> Tensor:
+        return self._log_density(*self.mixture(x), eps)
+
     def encoded_set_log_prob(self, h: Tensor, eps: Tensor) -> Tensor:
-        parameters = (t.unsqueeze(1) for t in self.encoded_mixture(h))
-        return self._log_density(*parameters, eps)
+        return self._log_density(*self.encoded_mixture(h), eps)
 
     def _log_normaliser(self, log_scale: Tensor, kurtosis: Tensor) -> Tensor:
         r"""The log of each component's constant, :math:`(...)`. The log-gamma is evaluated in
@@ -179,19 +184,35 @@ class SGEDMixture(BackgroundMixture):
         kurtosis: Tensor,
         eps: Tensor,
     ) -> Tensor:
-        r"""The mixture density at raw residuals ``eps`` :math:`(..., K)`, broadcasting against
-        the parameters' leading axes."""
-        N = loc.shape[-2]
-        offset = self.standardise(eps).unsqueeze(-2) - loc
-        # y_k = sum_j R_jk (z - mu)_j: a broadcast product, no batched matmul to export.
-        y = (offset.unsqueeze(-1) * rotation).sum(-2)
-        u = y * torch.exp(-log_scale) / (1 + skew * torch.sign(y))
-        squared_norm = (u * u).sum(-1).clamp_min(_SQUARED_NORM_FLOOR)
+        r"""The mixture density :math:`(B, G)` at raw residuals ``eps``, each condition's own
+        :math:`(B, G, K)` or a grid :math:`(G, K)` shared by all, given the :math:`B`
+        conditions' parameters.
+
+        A component's :math:`y = R^\top (z - \mu)` is linear in the standardised residual
+        :math:`z`, so every component's is one product of the residuals with the rotations
+        side by side, :math:`(B, K, N K)`, less :math:`R^\top \mu`; the squared norms of the
+        scaled :math:`u` are a second product, with a constant 0/1 matrix :math:`(N K, N)`.
+        onnxruntime runs the two products far faster than the broadcast
+        :math:`(B, G, N, K, K)` product and reductions they replace.
+        """
+        B, N, K = loc.shape
+        stacked = rotation.transpose(1, 2).reshape(B, K, N * K)
+        centre = (loc.unsqueeze(-1) * rotation).sum(-2).reshape(B, 1, N * K)
+        y = self.standardise(eps) @ stacked - centre
+        inverse_scale = torch.exp(-log_scale).reshape(B, 1, N * K)
+        skew = skew.reshape(B, 1, N * K)
+        # The half-axis scales: exp(s) (1 + lambda) where y >= 0, exp(s) (1 - lambda) below.
+        u = y * torch.where(y >= 0, inverse_scale / (1 + skew), inverse_scale / (1 - skew))
+        # From numpy at every call, so that tracing for export sees a constant.
+        sums = torch.as_tensor(np.kron(np.eye(N), np.ones((K, 1))), dtype=u.dtype)
+        squared_norm = ((u * u) @ sums).clamp_min(_SQUARED_NORM_FLOOR)
+        kurtosis = kurtosis.unsqueeze(1)
         log_power = 0.5 * kurtosis * torch.log(squared_norm)
         power = torch.exp(log_power.clamp(max=_LOG_POWER_CEILING))
+        log_weight = log_weight.unsqueeze(1)
         terms = (
             log_weight[..., :N]
-            + self._log_normaliser(log_scale, kurtosis)
+            + self._log_normaliser(log_scale, kurtosis.squeeze(1)).unsqueeze(1)
             - power
             + self.log_jacobian()
         )
