@@ -121,7 +121,10 @@ def train_command(
     ] = 20,
     memory_budget: Annotated[
         float,
-        typer.Option(help="GB of float32 train + val rows above which they stream from shards."),
+        typer.Option(
+            help="GB of float32 train + val rows that are loaded (peak: about their bytes more "
+            "than the process alone); above it they stream, holding a 256 MiB shuffle buffer."
+        ),
     ] = 1.0,
     streams: Annotated[
         int | None,

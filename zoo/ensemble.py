@@ -28,7 +28,7 @@ from zoo.claim import claim
 from zoo.data import Dataset
 from zoo.errors import InputError
 from zoo.models.ensemble import Ensemble
-from zoo.train import EVAL_BATCH, LOG
+from zoo.train import LOG, eval_batch
 
 WEIGHTS = ("equal", "fitted")
 r"""How the members are weighted: equally, or by EM on the validation split."""
@@ -52,10 +52,11 @@ def _member_log_prob(
     ensemble: Ensemble, condition: torch.Tensor, residual: torch.Tensor
 ) -> torch.Tensor:
     r"""The members' log densities :math:`(R, M)` of rows, float64, in batches."""
+    rows = eval_batch(tuple(condition.shape[1:]))
     return torch.cat(
         [
-            ensemble.member_log_prob(condition[i : i + EVAL_BATCH], residual[i : i + EVAL_BATCH])
-            for i in range(0, len(residual), EVAL_BATCH)
+            ensemble.member_log_prob(condition[i : i + rows], residual[i : i + rows])
+            for i in range(0, len(residual), rows)
         ]
     ).double()
 

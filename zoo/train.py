@@ -51,6 +51,16 @@ Rows = MemoryRows | StreamedRows
 
 LOG = "train_log.jsonl"
 EVAL_BATCH = 8192
+r"""Rows a scoring batch takes at most."""
+EVAL_VALUES = 1 << 21
+r"""Condition values a scoring batch takes at most (8 MB of float32): a batch of 8,192 images
+of 41 x 41 would hold about a gigabyte of an encoder's feature maps."""
+
+
+def eval_batch(condition_shape: tuple[int, ...]) -> int:
+    r"""Rows of a scoring batch of conditions of ``condition_shape``: :data:`EVAL_BATCH`, or
+    fewer where their values would pass :data:`EVAL_VALUES`."""
+    return max(1, min(EVAL_BATCH, EVAL_VALUES // math.prod(condition_shape)))
 
 
 class TrainingDiverged(RuntimeError):
@@ -73,7 +83,10 @@ class TrainConfig:
             noise of large steps, which the decay of the learning rate still removes.
         seed: Seed of the initial weights and of every epoch's shuffle.
         memory_budget: Gigabytes of float32 training and validation rows above which they
-            stream from their shards instead of being loaded (0: always stream).
+            stream from their shards instead of being loaded (0: always stream). Loaded rows
+            cost their bytes once (the split is read into one array and its statistics go by
+            blocks); streamed rows cost the shuffle buffer
+            (:data:`zoo.data.stream.BUFFER_BYTES`) whatever the split's size.
         streams: The streams a streamed split is read in, which with the seed fix its order
             (:mod:`zoo.data.stream`); by default one per process. One process given the
             streams of N processes takes the same steps as they do.
@@ -180,12 +193,13 @@ def _rows(
     model's standardisation from the training rows, and counts those a bounded family drops.
     """
     if not config.streams:
+        scoring = eval_batch(data.condition_shape)
         condition, residual, dropped = _load_split(data, "train", model)
         val_condition, val_residual, _ = _load_split(data, "val", model)
         model.set_normalisation(condition.numpy(), residual.numpy())
         return (
             MemoryRows(condition, residual, config.batch_size, config.seed, rank, world),
-            MemoryRows(val_condition, val_residual, EVAL_BATCH, config.seed, rank, world),
+            MemoryRows(val_condition, val_residual, scoring, config.seed, rank, world),
             dropped,
         )
     shards = split_files(data, "train")
@@ -203,7 +217,7 @@ def _rows(
         workers,
     )  # fmt: skip
     val_rows = StreamedRows(
-        split_files(data, "val"), shape, K, bounds, EVAL_BATCH, config.seed, 1, rank, world
+        split_files(data, "val"), shape, K, bounds, eval_batch(shape), config.seed, 1, rank, world
     )
     model.set_standardisation(*train_rows.count(_sum_over_processes, model.spec.is_image))
     dropped = sum(shard.rows for shard in shards) - train_rows.rows
@@ -225,7 +239,7 @@ def mean_nll(model: DensityModel, rows: Rows) -> float:
     was_training = model.training
     model.eval()
     total = torch.zeros(2, dtype=torch.float64)
-    for condition, residual in rows.scored(EVAL_BATCH):
+    for condition, residual in rows.scored(eval_batch(model.spec.condition_shape)):
         log_prob = model.log_prob(condition, residual)
         total += torch.stack([-log_prob.double().sum(), torch.tensor(len(log_prob))])
     if dist.is_initialized():
