@@ -74,6 +74,13 @@ def variants(path: Path, scratch: Path) -> dict[str, tuple[ort.InferenceSession,
     return out
 
 
+def own(session: ort.InferenceSession, feed: dict) -> dict:
+    """The inputs of ``feed`` that ``session`` takes: a simplified graph may drop an input it
+    does not use (the fixed Gaussian's condition)."""
+    names = {node.name for node in session.get_inputs()}
+    return {name: value for name, value in feed.items() if name in names}
+
+
 def measure(model: DensityModel, graph: str, seconds: float, scratch: Path) -> dict:
     sessions = variants(model.folder / model.manifest["graphs"][graph]["file"], scratch)
     inputs, _ = read_test_data(model.folder / model.manifest["graphs"][graph]["test_data"])
@@ -86,7 +93,7 @@ def measure(model: DensityModel, graph: str, seconds: float, scratch: Path) -> d
         feeds["30 x 1,000"] = {"features": features, "residual": residual}
     row = {"graph": graph}
     for variant, (session, nodes) in sessions.items():
-        outputs = session.run(None, inputs)
+        outputs = session.run(None, own(session, inputs))
         difference = max(
             float(np.max(np.abs(np.where(np.isfinite(a), a - b, 0.0))))
             for a, b in zip(outputs, reference, strict=True)
@@ -96,7 +103,8 @@ def measure(model: DensityModel, graph: str, seconds: float, scratch: Path) -> d
         times = {variant: [] for variant in sessions}
         for index in range(ROUNDS):
             for variant, (session, _) in sessions.items():
-                call = lambda session=session, feed=feed: session.run(None, feed)  # noqa: E731
+                mine = own(session, feed)
+                call = lambda session=session, feed=mine: session.run(None, feed)  # noqa: E731
                 times[variant].append(
                     timings(call, seconds / ROUNDS, warmup=5 if index == 0 else 1)
                 )

@@ -70,7 +70,7 @@ def test_every_graph_both_engines_and_the_targets(exported):
 
 
 def test_a_family_sampled_from_its_params_is_timed_sampling(exported):
-    results = bench(exported["sged-mixture"].folder, seconds=0.01)
+    results = bench(exported["sged-mixture"].folder, seconds=0.01, memory=False)
     rows = {row["graph"]: row for row in results["graphs"]}
     assert list(rows) == ["log_prob", "set_log_prob", "encoded_set_log_prob", "sample", "params"]
     sample = rows["sample"]["batch1"]
@@ -113,12 +113,12 @@ def test_thread_sweep_counts_every_threads_calls(exported):
 
 
 def test_flow_frame_samples_and_image_frame_uses_the_image(exported):
-    results = bench(exported["flow"].folder, seconds=0.01, torch_eager=False)
+    results = bench(exported["flow"].folder, seconds=0.01, torch_eager=False, memory=False)
     frames = {f["operation"]: f for f in results["trn_frame"]}
     assert frames["sample"]["evaluations"] == FRAME_SURFACES * FRAME_SAMPLES
     assert results["targets"][3]["target"] == "TRN frame, sample (ms)"
     assert results["targets"][2]["met"] is None and "not asked for" in results["torch_skipped"]
-    results = bench(exported["gmm-image"].folder, seconds=0.01, torch_eager=False)
+    results = bench(exported["gmm-image"].folder, seconds=0.01, torch_eager=False, memory=False)
     assert results["trn_frame"][0]["evaluations"] == FRAME_SURFACES * 8 * 8
     # Image conditions: the batch-1 latency target is for vector conditions only.
     assert results["targets"][1]["met"] is None
@@ -130,14 +130,14 @@ def test_torch_column_is_skipped_without_the_run(exported, tmp_path):
     manifest = json.loads((folder / "manifest.json").read_text())
     manifest["run"]["folder"] = str(tmp_path / "gone")
     (folder / "manifest.json").write_text(json.dumps(manifest))
-    results = bench(folder, seconds=0.01)
+    results = bench(folder, seconds=0.01, memory=False)
     assert "is not here" in results["torch_skipped"] and results["torch"] is None
     assert all(row["batch1"]["torch"] is None for row in results["graphs"])
     assert "torch column skipped" in _text(results)
     manifest["run"]["folder"] = exported["discretized"].manifest["run"]["folder"]
     manifest["run"]["model_sha256"] = "0" * 64
     (folder / "manifest.json").write_text(json.dumps(manifest))
-    assert "changed since the export" in bench(folder, seconds=0.01)["torch_skipped"]
+    assert "changed since the export" in bench(folder, seconds=0.01, memory=False)["torch_skipped"]
 
 
 def test_cli_writes_json_and_refuses_bad_input(exported, tmp_path, capsys):

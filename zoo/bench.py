@@ -270,7 +270,11 @@ def _latency(times: np.ndarray | None) -> dict[str, float] | None:
 
 
 def bench(
-    export: str | Path, threads: int = 1, torch_eager: bool = True, seconds: float = 0.5
+    export: str | Path,
+    threads: int = 1,
+    torch_eager: bool = True,
+    seconds: float = 0.5,
+    memory: bool = True,
 ) -> dict[str, Any]:
     r"""Times every graph of an export folder with onnxruntime and, where it can, torch eager.
 
@@ -280,10 +284,13 @@ def bench(
         torch_eager: Whether to time the torch model too, when its run folder is here.
         seconds: Time spent on each engine's measurement, in :data:`ROUNDS` rounds that
             alternate with the other engine's (at least 3 calls a round).
+        memory: Whether to measure the loaded model's resident memory, in a fresh process
+            (:func:`loaded_memory`).
 
     Returns:
-        The results: ``graphs`` (latency at batch 1, throughput at batch 1,024, each for
-        onnxruntime and torch, and the speed-up), ``trn_frame`` and ``targets``.
+        The results: ``graphs`` (latency at batch 1, throughput at batch 1,024, each for the
+        runtime, the bare session and torch, and the speed-up), ``floor``, ``trn_frame``,
+        ``memory`` and ``targets``.
 
     Raises:
         InputError: Not a loadable export folder, or a bad ``threads``.
@@ -317,7 +324,7 @@ def bench(
         "floor": _floor(threads, seconds),
         "trn_frame": frames,
         "range_check": _range_check(model, seconds),
-        "memory": loaded_memory(model.folder),
+        "memory": loaded_memory(model.folder, repeats=1) if memory else None,
     }
     results["targets"] = _targets(results)
     return results

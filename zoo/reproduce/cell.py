@@ -46,6 +46,7 @@ class CellTask:
         evaluation: Options of :func:`zoo.evaluate.evaluate_run`.
         bench_seconds: Time per engine that :func:`zoo.bench.bench` spends on each graph.
         bench_torch: Whether the bench times torch eager beside onnxruntime.
+        bench_memory: Whether the bench measures the loaded model's memory.
     """
 
     cell: Cell
@@ -57,6 +58,7 @@ class CellTask:
     evaluation: dict[str, Any]
     bench_seconds: float
     bench_torch: bool
+    bench_memory: bool
 
     def settings(self) -> dict[str, Any]:
         r"""What a finished cell's record must repeat for the cell to count as done."""
@@ -226,7 +228,12 @@ def _evaluate(task: CellTask, steps: dict[str, float]) -> dict[str, Any]:
     start = time.perf_counter()
     write_json(
         export / "bench.json",
-        bench(export, torch_eager=task.bench_torch, seconds=task.bench_seconds),
+        bench(
+            export,
+            torch_eager=task.bench_torch,
+            seconds=task.bench_seconds,
+            memory=task.bench_memory,
+        ),
     )
     steps["bench"] = time.perf_counter() - start
     write_model_card(run, export, out=task.cards / f"{task.cell.model_id}.md")

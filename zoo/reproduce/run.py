@@ -34,7 +34,8 @@ RECIPES = Path(__file__).resolve().parent.parent.parent / "datasets"
 QUICK_SPLITS = {"train": 2000, "val": 500, "test": 500}
 r"""The splits of ``--quick``'s datasets: enough rows to run every step, not to learn."""
 
-# --quick: two epochs, metrics on few rows and samples, a bench of onnxruntime alone.
+# --quick: two epochs, metrics on few rows and samples, a bench of onnxruntime alone and
+# without the loaded model's memory.
 _QUICK_TRAINING = {"max_epochs": 2, "patience": 2}
 _QUICK_EVALUATION = {"calibration_rows": 100, "samples": 200}
 _BENCH_SECONDS = {False: 0.5, True: 0.01}
@@ -274,6 +275,7 @@ def _task(
         evaluation=evaluation,
         bench_seconds=_BENCH_SECONDS[quick],
         bench_torch=not quick,
+        bench_memory=not quick,
     )
 
 
