@@ -208,6 +208,11 @@ def test_surely_inside_never_passes_a_flagged_image():
             assert condition_range.excess(x)[0] <= MARGIN
     # It is not so conservative that it passes nothing: the training images pass.
     assert passed >= len(images)
+    # Batches: passed exactly when every image would pass alone.
+    for start in range(0, len(candidates), 97):
+        batch = candidates[start : start + 5]
+        alone = all(condition_range.surely_inside(x[None]) for x in batch)
+        assert condition_range.surely_inside(batch) == alone
     for bad in (np.nan, np.inf, 1e30):
         x = images[:1].astype(np.float32)
         x[0, 4, 4] = bad

@@ -156,7 +156,7 @@ class ConditionRange:
             return bool((x >= self._inside_lower).all() and (x <= self._inside_upper).all())
         pixels = x.reshape(len(x), -1)
         if len(pixels) != 1:
-            return bool(self.excess(x).max() <= MARGIN)
+            return self._images_surely_inside(pixels)
         flat = pixels[0]
         low, high = float(flat.min()), float(flat.max())
         lower, upper = self._inside_lower, self._inside_upper
@@ -179,6 +179,32 @@ class ConditionRange:
             and mean + mean_error <= upper[0]
             and lower[1] <= std_low
             and std_high <= upper[1]
+        )
+
+    def _images_surely_inside(self, pixels: np.ndarray) -> bool:
+        r""":meth:`surely_inside` for a batch of images :math:`(B, n)`, float32: the same
+        bounds, row by row, in numpy's vectorised operations."""
+        low, high = pixels.min(axis=1).astype(np.float64), pixels.max(axis=1).astype(np.float64)
+        lower, upper = self._inside_lower, self._inside_upper
+        exact = (lower[2] <= low) & (low <= upper[2]) & (lower[3] <= high) & (high <= upper[3])
+        if not exact.all():
+            return False
+        size = pixels.shape[1]
+        bound = np.maximum(-low, high)
+        mean = (pixels @ self._ones(size)).astype(np.float64) / size
+        square = np.einsum("ij,ij->i", pixels, pixels).astype(np.float64) / size
+        mean_error = size * _UNIT_ROUNDOFF * bound
+        variance_error = 3 * size * _UNIT_ROUNDOFF * bound * bound
+        variance = square - mean * mean
+        std_low = np.sqrt(np.maximum(variance - variance_error, 0.0))
+        std_high = np.sqrt(np.maximum(variance + variance_error, 0.0))
+        return bool(
+            (
+                (lower[0] <= mean - mean_error)
+                & (mean + mean_error <= upper[0])
+                & (lower[1] <= std_low)
+                & (std_high <= upper[1])
+            ).all()
         )
 
     def _ones(self, size: int) -> np.ndarray:

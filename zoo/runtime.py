@@ -439,6 +439,8 @@ class DensityModel:
     def _check_range(self, x: np.ndarray) -> None:
         if self.out_of_range_policy == "warn" and self._warned:
             return
+        if self.condition_range.surely_inside(x):
+            return
         excess = self.condition_range.excess(x)
         flagged = excess > MARGIN
         if not flagged.any():
