@@ -29,9 +29,9 @@ IMAGE_FEATURES = ("mean", "std", "min", "max")
 r"""The summary features of an image condition, over its pixels."""
 
 _UNIT_ROUNDOFF = 2.0**-24
+r"""float32's unit roundoff."""
 _FEW = 64
 r"""Up to this many values, vector conditions are compared on Python floats."""
-r"""float32's unit roundoff."""
 
 MARGIN = 0.25
 r"""Widths of a feature's training range beyond it before a condition is flagged: held-out
