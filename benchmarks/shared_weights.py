@@ -14,9 +14,6 @@ weights, each graph re-serialised with its external data inlined) and compares:
 import argparse
 import json
 import shutil
-import statistics
-import subprocess
-import sys
 import tempfile
 from pathlib import Path
 
@@ -24,34 +21,12 @@ import onnx
 from rich.console import Console
 from rich.table import Table
 
+from zoo.bench import loaded_memory
 from zoo.files import sha256_file
 from zoo.machine import describe_machine
 from zoo.registry.index import SHIPPED, read_index
 
 RESULTS = Path(__file__).parent / "results"
-
-_MEASURE = """
-import sys
-from pathlib import Path
-
-import numpy as np
-import onnxruntime
-
-
-def rss():
-    for line in Path("/proc/self/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) * 1024
-
-
-from zoo.runtime import DensityModel
-
-before = rss()
-model = DensityModel.load(sys.argv[1])
-x = np.zeros((1, *model.condition_shape), np.float32)
-model.log_prob(x, np.zeros((1, model.K), np.float32))
-print(rss() - before)
-"""
 
 
 def inline_copy(folder: Path, target: Path) -> Path:
@@ -74,19 +49,9 @@ def folder_bytes(folder: Path) -> int:
     return sum(path.stat().st_size for path in folder.rglob("*") if path.is_file())
 
 
-def loaded_bytes(folder: Path, repeats: int = 3) -> int:
-    runs = [
-        int(
-            subprocess.run(
-                [sys.executable, "-c", _MEASURE, str(folder)],
-                check=True,
-                capture_output=True,
-                text=True,
-            ).stdout
-        )  # fmt: skip
-        for _ in range(repeats)
-    ]
-    return int(statistics.median(runs))
+def loaded_memory_bytes(folder: Path) -> int:
+    """The median of three fresh processes' resident memory gain from loading ``folder``."""
+    return loaded_memory(folder, repeats=3)["loaded_bytes"]
 
 
 def main() -> None:
@@ -110,8 +75,8 @@ def main() -> None:
                     "weights_bytes": manifest["weights"]["bytes"],
                     "folder_bytes_before": folder_bytes(inline),
                     "folder_bytes_after": folder_bytes(folder),
-                    "loaded_bytes_before": loaded_bytes(inline),
-                    "loaded_bytes_after": loaded_bytes(folder),
+                    "loaded_bytes_before": loaded_memory_bytes(inline),
+                    "loaded_bytes_after": loaded_memory_bytes(folder),
                 }
             )
     table = Table(title="One copy of the weights per export (sizes in MB)")

@@ -476,9 +476,10 @@ def thread_sweep(
     """
     model = DensityModel.load(export)
     rng = np.random.default_rng(4)
+    conditions = _held_out_conditions(model)
     rows = []
     for batch in batches:
-        inputs = _inputs(model, batch, rng, _held_out_conditions(model))
+        inputs = _inputs(model, batch, rng, conditions)
         for count in threads:
             calls, elapsed = _shared_calls(model, inputs, count, seconds)
             rows.append(
