@@ -49,6 +49,7 @@ from stonesoup.types.prediction import ParticleStatePrediction  # noqa: E402
 from stonesoup.types.state import ParticleState, State  # noqa: E402
 from stonesoup.updater.particle import ParticleUpdater  # noqa: E402
 
+from zoo.core.machine import describe_machine  # noqa: E402
 from zoo.estimators import (  # noqa: E402
     FilterSettings,
     Flight,
@@ -62,7 +63,6 @@ from zoo.estimators.fix import FixSearch  # noqa: E402
 from zoo.estimators.fly import fly_model  # noqa: E402
 from zoo.estimators.navigation import error_summary, radial_errors  # noqa: E402
 from zoo.estimators.stonesoup import LearnedMeasurementModel  # noqa: E402
-from zoo.machine import describe_machine  # noqa: E402
 from zoo.runtime import DensityModel  # noqa: E402
 
 FAMILIES = ("fixed-gaussian", "gaussian", "gmm")

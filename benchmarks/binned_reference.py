@@ -25,9 +25,10 @@ from rich.console import Console
 from rich.progress import track
 from rich.table import Table
 
-from zoo.checkpoint import load_config, load_model
+from zoo.core.machine import describe_machine
+from zoo.core.run_folder import load_config
 from zoo.data import Dataset
-from zoo.machine import describe_machine
+from zoo.training.checkpoint import load_model
 
 SUB = 64
 CHECK_ROWS = 200

@@ -17,9 +17,9 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
+from zoo.core.machine import describe_machine
 from zoo.data import build_dataset
 from zoo.data.recipe import parse_recipe
-from zoo.machine import describe_machine
 
 CASES = [
     # (label, source, K, train rows, shard rows, simulator options)

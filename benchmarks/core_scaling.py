@@ -22,7 +22,7 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from zoo.machine import describe_machine
+from zoo.core.machine import describe_machine
 
 
 def python_loop() -> None:

@@ -2,10 +2,10 @@
 
 1. Accuracy: the seeds' gmm runs (benchmarks/runs/gmm.scalar-k2.seed{0..4}, trained with the
    Table I cell's settings, `--components 16 --max-epochs 300 --patience 300
-   --learning-rate 3e-3`) combined by `zoo.ensemble.make_ensemble` with equal weights and
+   --learning-rate 3e-3`) combined by `zoo.training.ensemble.make_ensemble` with equal weights and
    with weights fitted by EM on the validation split, scored by `zoo eval` on the test split:
    the gap to the true density, against each member's.
-2. Latency: an exported ensemble of five members against one member, with `zoo.bench.bench`
+2. Latency: an exported ensemble of five members against one member, with `zoo.export.bench.bench`
    (batch-1 log_prob and the TRN frame of 50 surfaces). For a TRN model the members are five
    copies of one run (`--trn-run`): the cost of five members does not depend on their weights,
    and five more TRN trainings are not needed to time them.
@@ -28,11 +28,11 @@ import torch  # noqa: E402
 from rich.console import Console  # noqa: E402
 from rich.table import Table  # noqa: E402
 
-from zoo.bench import bench  # noqa: E402
-from zoo.ensemble import make_ensemble  # noqa: E402
-from zoo.evaluate import evaluate_run  # noqa: E402
+from zoo.core.machine import describe_machine  # noqa: E402
 from zoo.export import export_run  # noqa: E402
-from zoo.machine import describe_machine  # noqa: E402
+from zoo.export.bench import bench  # noqa: E402
+from zoo.training.ensemble import make_ensemble  # noqa: E402
+from zoo.training.evaluate import evaluate_run  # noqa: E402
 
 TARGETS = {"scalar_k2_gap": 0.029, "latency_ratio": 3.0}
 

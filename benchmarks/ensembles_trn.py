@@ -13,7 +13,7 @@ finds a terrain the members never saw.
    information between member and residual) of every trn-synthetic@1.0.0 test surface: the
    AUROC of water against the five terrains it saw. Beside it, the same for the ensemble of
    part 1, which saw water (how much of the score is the terrain's own ambiguity), and the
-   runtime's out-of-range score of the training conditions' range (`zoo.condition_range`),
+   runtime's out-of-range score of the training conditions' range (`zoo.runtime.condition_range`),
    and a distance in the members' feature space that no export holds: each member's
    Mahalanobis distance of a surface's encoder features to the Gaussian of its first 15,000
    training surfaces' features, averaged over the members (Lee et al., 2018).
@@ -38,13 +38,13 @@ import torch  # noqa: E402
 from rich.console import Console  # noqa: E402
 from rich.table import Table  # noqa: E402
 
-from zoo.checkpoint import load_model  # noqa: E402
-from zoo.condition_range import ConditionRange  # noqa: E402
+from zoo.core.machine import describe_machine  # noqa: E402
 from zoo.data import Dataset  # noqa: E402
-from zoo.ensemble import make_ensemble  # noqa: E402
-from zoo.evaluate import epistemic_scores, evaluate_run, numpy_log_prob  # noqa: E402
-from zoo.machine import describe_machine  # noqa: E402
 from zoo.metrics import auroc  # noqa: E402
+from zoo.runtime.condition_range import ConditionRange  # noqa: E402
+from zoo.training.checkpoint import load_model  # noqa: E402
+from zoo.training.ensemble import make_ensemble  # noqa: E402
+from zoo.training.evaluate import epistemic_scores, evaluate_run, numpy_log_prob  # noqa: E402
 
 TARGETS = {"nll_standard_errors": 3.0, "held_out_auroc": 0.85}
 HELD_OUT = "water"

@@ -20,9 +20,10 @@ from rich.console import Console
 from rich.table import Table
 from train_families import RECIPES, SETTINGS, dataset_folder, machine
 
+from zoo.core.run_folder import LOG
 from zoo.data import load_recipe
 from zoo.models import FAMILIES
-from zoo.train import LOG, TrainConfig, train
+from zoo.training.train import TrainConfig, train
 
 
 def main() -> None:

@@ -4,9 +4,10 @@ Trains every family on datasets/quickstart.toml (scalar conditions) and datasets
 (33x33 NCC similarity surfaces) with its default architecture for a few epochs (latency depends
 on the architecture, not on how well it is trained), or reuses the runs left by an earlier
 invocation; exports each with `zoo.export.export_run` (reusing an export whose manifest
-names the same weights); benches it with `zoo.bench.bench`: batch-1 latency (median, p90) and
-batch-1,024 throughput of every graph, and a TRN frame of 50 surfaces. Prints the tables and
-writes benchmarks/results/export_bench.json with the machine and the parity of every graph.
+names the same weights); benches it with `zoo.export.bench.bench`: batch-1 latency (median,
+p90) and batch-1,024 throughput of every graph, and a TRN frame of 50 surfaces. Prints the
+tables and writes benchmarks/results/export_bench.json with the machine and the parity of
+every graph.
 
     python benchmarks/export_bench.py [--families gmm flow] [--datasets quickstart trn-tiny]
                                       [--epochs 5] [--seconds 1.0] [--reexport]
@@ -25,13 +26,13 @@ import torch
 from rich.console import Console
 from rich.table import Table
 
-from zoo.bench import bench, bench_table
-from zoo.checkpoint import CONFIG, MODEL
+from zoo.core.machine import describe_machine
+from zoo.core.run_folder import CONFIG, MODEL
 from zoo.data import build_dataset, load_recipe
 from zoo.export import export_run
-from zoo.machine import describe_machine
+from zoo.export.bench import bench, bench_table
 from zoo.models import FAMILIES
-from zoo.train import TrainConfig, train
+from zoo.training.train import TrainConfig, train
 
 RECIPES = Path(__file__).parent.parent / "datasets"
 

@@ -48,13 +48,13 @@ import numpy as np  # noqa: E402
 from rich.console import Console  # noqa: E402
 from rich.table import Table  # noqa: E402
 
+from zoo.core.machine import describe_machine  # noqa: E402
 from zoo.errors import InputError, MissingExtra  # noqa: E402
 from zoo.estimators import FilterSettings, Flight, load_flight_recipe  # noqa: E402
 from zoo.estimators.fix import FixSearch  # noqa: E402
 from zoo.estimators.flight_plots import plot_flight  # noqa: E402
 from zoo.estimators.fly import fly_model, frame_fixers, summarise  # noqa: E402
 from zoo.estimators.navigation import error_summary  # noqa: E402
-from zoo.machine import describe_machine  # noqa: E402
 from zoo.runtime import DensityModel  # noqa: E402
 
 FAMILIES = ("fixed-gaussian", "gaussian", "gmm", "discretized", "flow")

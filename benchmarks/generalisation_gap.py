@@ -23,10 +23,11 @@ from rich.console import Console
 from rich.table import Table
 from train_families import run_folder
 
-from zoo.checkpoint import MODEL, load_config, load_model
+from zoo.core.run_folder import MODEL, load_config
 from zoo.data import Dataset
-from zoo.evaluate import numpy_log_prob
 from zoo.metrics import nll_summary
+from zoo.training.checkpoint import load_model
+from zoo.training.evaluate import numpy_log_prob
 
 
 def gaps(folders: list[Path], rows: int) -> dict:

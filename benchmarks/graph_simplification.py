@@ -25,8 +25,8 @@ import onnxslim
 from rich.console import Console
 from rich.table import Table
 
+from zoo.core.machine import describe_machine
 from zoo.export.test_data import read_test_data
-from zoo.machine import describe_machine
 from zoo.runtime import DensityModel, timings
 
 RESULTS = Path(__file__).parent / "results"

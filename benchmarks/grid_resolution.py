@@ -18,11 +18,12 @@ from pathlib import Path
 from rich.console import Console
 from rich.table import Table
 
-from zoo.checkpoint import load_config, load_model
+from zoo.core.machine import describe_machine
+from zoo.core.run_folder import load_config
 from zoo.data import Dataset
-from zoo.evaluate import TRUTH_KEYS, numpy_grid_log_prob, numpy_log_prob
-from zoo.machine import describe_machine
 from zoo.metrics import conditional_hellinger, default_bins
+from zoo.training.checkpoint import load_model
+from zoo.training.evaluate import TRUTH_KEYS, numpy_grid_log_prob, numpy_log_prob
 
 
 def main() -> None:

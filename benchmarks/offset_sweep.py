@@ -34,10 +34,10 @@ from rich.console import Console  # noqa: E402
 from rich.progress import track  # noqa: E402
 from rich.table import Table  # noqa: E402
 
+from zoo.core.files import read_toml  # noqa: E402
+from zoo.core.machine import describe_machine  # noqa: E402
 from zoo.estimators import LandmarkLikelihood  # noqa: E402
 from zoo.estimators.fix import FixSearch, frame_fix  # noqa: E402
-from zoo.files import read_toml  # noqa: E402
-from zoo.machine import describe_machine  # noqa: E402
 from zoo.runtime import DensityModel  # noqa: E402
 from zoo.trn import CLASSES, SurfaceSimulator, TRNConfig  # noqa: E402
 

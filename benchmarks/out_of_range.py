@@ -28,12 +28,12 @@ import numpy as np  # noqa: E402
 from rich.console import Console  # noqa: E402
 from rich.table import Table  # noqa: E402
 
-from zoo.condition_range import MARGIN  # noqa: E402
+from zoo.core.machine import describe_machine  # noqa: E402
 from zoo.data import Dataset  # noqa: E402
 from zoo.estimators import Flight, load_flight_recipe  # noqa: E402
-from zoo.machine import describe_machine  # noqa: E402
 from zoo.metrics import auroc  # noqa: E402
 from zoo.runtime import DensityModel  # noqa: E402
+from zoo.runtime.condition_range import MARGIN  # noqa: E402
 
 TARGETS = {"vector_auroc": 0.95}
 FLIGHT_FRAMES = 40

@@ -1,11 +1,11 @@
 """The runtime's cost above onnxruntime itself: `zoo bench` over models, and a thread sweep.
 
-For each export or registry name, `zoo.bench.bench` (one thread) times every graph through
+For each export or registry name, `zoo.export.bench.bench` (one thread) times every graph through
 `DensityModel` (every check on, on conditions inside the training range where its dataset is
 here) against the graph's bare `InferenceSession.run` on the same inputs, in interleaved
 rounds, with the floor (an identity graph through IO binding) and the resident memory a fresh
-process gains by loading the model; `zoo.bench.thread_sweep` then times one model shared by 1,
-2 and 4 threads at batch 1 and 1,024. Prints the tables and writes
+process gains by loading the model; `zoo.export.bench.thread_sweep` then times one model
+shared by 1, 2 and 4 threads at batch 1 and 1,024. Prints the tables and writes
 benchmarks/results/runtime_overhead.json.
 
     python benchmarks/runtime_overhead.py [MODEL ...] [--seconds 1]
@@ -18,8 +18,8 @@ from pathlib import Path
 from rich.console import Console
 from rich.table import Table
 
-from zoo.bench import bench, thread_sweep, thread_table
-from zoo.machine import describe_machine
+from zoo.core.machine import describe_machine
+from zoo.export.bench import bench, thread_sweep, thread_table
 
 RESULTS = Path(__file__).parent / "results"
 DEFAULT = (

@@ -5,8 +5,8 @@ the paired NLL difference of each model to the sged-mixture, row by row over the
 rows (`test_log_prob.npy`), with its standard error and how many SE it is. Then, on a quiet
 machine and one thread, one training at a time: the seconds of an epoch of each family with its
 cell's settings (the median of --epochs epochs after the first, on the cell's dataset), and the
-batch-1 `log_prob` latency of each cell's export with `zoo.bench.bench`, all exports measured
-in the same run. Prints a table and writes benchmarks/results/sged_mixture_trn.json.
+batch-1 `log_prob` latency of each cell's export with `zoo.export.bench.bench`, all exports
+measured in the same run. Prints a table and writes benchmarks/results/sged_mixture_trn.json.
 
     python benchmarks/sged_mixture_trn.py [--root runs/reproduce] [--rows gmm-k3 gmm flow]
 """
@@ -24,10 +24,11 @@ from rich.console import Console
 from rich.table import Table
 from train_families import machine
 
-from zoo.bench import bench
+from zoo.core.run_folder import LOG
+from zoo.export.bench import bench
 from zoo.reproduce import TABLES
 from zoo.reproduce.cell import LOG_PROB
-from zoo.train import LOG, TrainConfig, train
+from zoo.training.train import TrainConfig, train
 
 COLUMN = "trn-synthetic"
 MODEL = "sged-mixture"

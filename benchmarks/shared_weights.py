@@ -21,9 +21,9 @@ import onnx
 from rich.console import Console
 from rich.table import Table
 
-from zoo.bench import loaded_memory
-from zoo.files import sha256_file
-from zoo.machine import describe_machine
+from zoo.core.files import sha256_file
+from zoo.core.machine import describe_machine
+from zoo.export.bench import loaded_memory
 from zoo.registry.index import SHIPPED, read_index
 
 RESULTS = Path(__file__).parent / "results"

@@ -36,10 +36,10 @@ from pathlib import Path  # noqa: E402
 from rich.console import Console  # noqa: E402
 from rich.table import Table  # noqa: E402
 
+from zoo.core.machine import describe_machine  # noqa: E402
+from zoo.core.run_folder import LOG  # noqa: E402
 from zoo.data import Dataset, build_dataset, load_recipe  # noqa: E402
 from zoo.data.stream import stream_shards  # noqa: E402
-from zoo.machine import describe_machine  # noqa: E402
-from zoo.train import LOG  # noqa: E402
 
 RUNS = Path("benchmarks/runs/streaming")
 TARGETS = {"epoch_ratio": 1.15, "peak_gb": 2.0}

@@ -20,8 +20,8 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from zoo.bench import _held_out_conditions, _inputs
-from zoo.machine import describe_machine
+from zoo.core.machine import describe_machine
+from zoo.export.bench import _held_out_conditions, _inputs
 from zoo.runtime import DensityModel
 
 RESULTS = Path(__file__).parent / "results"

@@ -1,16 +1,16 @@
 """Every family trained and evaluated on Table I datasets: NLL, gap to the truth, Hellinger, time.
 
 Builds each dataset from its committed recipe if it is not built yet, trains every family with
-`zoo.train.train` and the settings of SETTINGS below, scores it with `zoo.evaluate.evaluate_run`
-on the test split, prints a table and writes benchmarks/results/train_families.json. Each
-training runs in its own process on one thread; `--jobs 2` runs two at once, one per core, so a
-reported time is what one core takes. `--seeds` lists the seeds to train, with the same
-settings, to count runs whose loss became non-finite; every seed is scored, the table shows seed
-0's metrics and the gap's spread over seeds, and `--score-only` scores run folders an earlier
-run left (a rescored seed counts among the trained ones where its folder shows a run with the
-same settings that reached its end). A run merges into the JSON: it replaces the rows of the
-datasets and families it trains, and adds its seeds to a row's earlier ones where the settings
-are the same, so the NaN count can grow in parts.
+`zoo.training.train.train` and the settings of SETTINGS below, scores it with
+`zoo.training.evaluate.evaluate_run` on the test split, prints a table and writes
+benchmarks/results/train_families.json. Each training runs in its own process on one thread;
+`--jobs 2` runs two at once, one per core, so a reported time is what one core takes. `--seeds`
+lists the seeds to train, with the same settings, to count runs whose loss became non-finite; every
+seed is scored, the table shows seed 0's metrics and the gap's spread over seeds, and `--score-
+only` scores run folders an earlier run left (a rescored seed counts among the trained ones where
+its folder shows a run with the same settings that reached its end). A run merges into the JSON: it
+replaces the rows of the datasets and families it trains, and adds its seeds to a row's earlier
+ones where the settings are the same, so the NaN count can grow in parts.
 
     python benchmarks/train_families.py [--datasets scalar-k1 scalar-k2] [--families gmm flow]
     python benchmarks/train_families.py --families gmm --seeds 1 2 3 4
@@ -31,13 +31,13 @@ from rich.console import Console
 from rich.progress import Progress
 from rich.table import Table
 
-from zoo.checkpoint import CONFIG, training_finished
+from zoo.core.machine import describe_machine
+from zoo.core.run_folder import CONFIG, LOG, training_finished
 from zoo.data import build_dataset, load_recipe
-from zoo.evaluate import evaluate_run
-from zoo.machine import describe_machine
 from zoo.models import FAMILIES
 from zoo.reproduce import TABLES
-from zoo.train import LOG, TrainConfig, TrainingDiverged, train
+from zoo.training.evaluate import evaluate_run
+from zoo.training.train import TrainConfig, TrainingDiverged, train
 
 RECIPES = Path(__file__).parent.parent / "datasets"
 

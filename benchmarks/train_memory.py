@@ -27,9 +27,9 @@ from pathlib import Path
 from rich.console import Console
 from rich.table import Table
 
+from zoo.core.machine import describe_machine
 from zoo.data import Dataset
-from zoo.machine import describe_machine
-from zoo.train_input import split_bytes
+from zoo.training.input import split_bytes
 
 RESULTS = Path(__file__).parent / "results"
 ROOT = Path(__file__).resolve().parent.parent

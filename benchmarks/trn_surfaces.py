@@ -26,9 +26,9 @@ import scipy
 from rich.console import Console
 from rich.table import Table
 
+from zoo.core.machine import describe_machine
 from zoo.data import Dataset, build_dataset
 from zoo.data.recipe import parse_recipe
-from zoo.machine import describe_machine
 from zoo.trn import SurfaceSimulator, TRNConfig, ncc_surface, recentre, refine
 from zoo.trn.camera import capture
 from zoo.trn.matching import classify, second_peak

@@ -15,7 +15,7 @@ import torch
 from zoo.data import build_dataset
 from zoo.data.recipe import parse_recipe
 from zoo.export import export_run
-from zoo.train import TrainConfig, train
+from zoo.training.train import TrainConfig, train
 
 
 def _recipe(name, K, source="sged-scalar", simulator=None):

@@ -9,7 +9,8 @@ import torch
 from export_cases import exports
 from rich.console import Console
 
-from zoo.bench import (
+from zoo.cli import run
+from zoo.export.bench import (
     FRAME_SAMPLES,
     FRAME_SURFACES,
     IDENTITY_GRAPH,
@@ -20,7 +21,6 @@ from zoo.bench import (
     thread_sweep,
     thread_table,
 )
-from zoo.cli import run
 
 
 @pytest.fixture(scope="module")

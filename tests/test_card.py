@@ -7,18 +7,18 @@ import numpy as np
 import pytest
 from export_cases import exports
 
-from zoo.bench import bench
-from zoo.card import README, model_card, write_model_card
-from zoo.catalogue import catalogue
-from zoo.checkpoint import load_model
 from zoo.cli import run
+from zoo.core.files import write_json
 from zoo.data import build_dataset
 from zoo.data.recipe import parse_recipe
 from zoo.errors import InputError
-from zoo.evaluate import evaluate_run
-from zoo.files import write_json
+from zoo.export.bench import bench
+from zoo.registry.card import README, model_card, write_model_card
+from zoo.registry.catalogue import catalogue
 from zoo.runtime import DensityModel
-from zoo.train import train
+from zoo.training.checkpoint import load_model
+from zoo.training.evaluate import evaluate_run
+from zoo.training.train import train
 
 
 @pytest.fixture(scope="module")

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from zoo.condition_range import IMAGE_FEATURES, MARGIN, ConditionRange, summary_features
+from zoo.runtime.condition_range import IMAGE_FEATURES, MARGIN, ConditionRange, summary_features
 
 
 @pytest.mark.parametrize("shape", [(3,), (6, 5)])

@@ -8,9 +8,9 @@ import h5py
 import numpy as np
 import pytest
 
+from zoo.core.files import sha256_file
 from zoo.data import Dataset, build_dataset, load_recipe
 from zoo.errors import ChecksumError, InputError
-from zoo.files import sha256_file
 from zoo.sim import MMSGED
 
 SOURCES = [

@@ -18,7 +18,7 @@ from zoo.estimators.fix import FixSearch
 from zoo.estimators.fly import fly_model
 from zoo.export import export_run
 from zoo.runtime import DensityModel
-from zoo.train import TrainConfig, train
+from zoo.training.train import TrainConfig, train
 
 TINY = Path(__file__).resolve().parents[1] / "flights" / "tiny.toml"
 SURFACES = {

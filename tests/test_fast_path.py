@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 from export_cases import CASES, exports
 
-from zoo.condition_range import MARGIN, ConditionRange
 from zoo.data import Dataset
 from zoo.errors import InputError
 from zoo.runtime import DensityModel, OutOfRangeError, OutOfRangeWarning
+from zoo.runtime.condition_range import MARGIN, ConditionRange
 
 CASES_K = {"k1": 1, "k2": 2, "image": 2}
 GRAPH_CALLS = {

@@ -11,8 +11,8 @@ import weakref
 
 import pytest
 
-from zoo.claim import CLAIM, FolderInUse, claim
-from zoo.interrupt import Interrupted, deferred_signals, stop_on_signals
+from zoo.core.claim import CLAIM, FolderInUse, claim
+from zoo.core.interrupt import Interrupted, deferred_signals, stop_on_signals
 
 RECIPE = """
 name = "stop"
@@ -199,7 +199,7 @@ def test_two_trainings_on_one_folder_run_one(scalar, tmp_path):
 
 def test_claims_nest_in_a_process_and_exclude_others(tmp_path):
     holder = [sys.executable, "-c",
-              "import sys, time; from pathlib import Path; from zoo.claim import claim\n"
+              "import sys, time; from pathlib import Path; from zoo.core.claim import claim\n"
               f"with claim(Path({str(tmp_path)!r}), 'a test'):\n"
               "    print('held', flush=True); time.sleep(60)"]  # fmt: skip
     process = subprocess.Popen(holder, stdout=subprocess.PIPE, text=True, env=ENV)

@@ -20,7 +20,7 @@ from zoo.metrics import (
     nll_by_label,
     nll_summary,
 )
-from zoo.plots import plot_calibration, plot_densities
+from zoo.metrics.plots import plot_calibration, plot_densities
 from zoo.sim import MMSGED, ScalarConditioned
 
 

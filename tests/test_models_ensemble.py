@@ -10,16 +10,16 @@ from densities import cell_masses, chi_square_pvalue
 from export_cases import CASES, exports
 from scipy.stats import multivariate_normal
 
-from zoo.card import write_model_card
-from zoo.checkpoint import load_model
 from zoo.cli import run
 from zoo.data import Dataset
-from zoo.ensemble import fit_weights, make_ensemble
 from zoo.errors import InputError
-from zoo.evaluate import EPISTEMIC, epistemic_scores, evaluate_run, metrics_table
 from zoo.export import export_run
 from zoo.models.ensemble import GaussianEnsemble
+from zoo.registry.card import write_model_card
 from zoo.runtime import DensityModel
+from zoo.training.checkpoint import load_model
+from zoo.training.ensemble import fit_weights, make_ensemble
+from zoo.training.evaluate import EPISTEMIC, epistemic_scores, evaluate_run, metrics_table
 
 
 @pytest.fixture(scope="module")

@@ -6,10 +6,10 @@ import json
 import numpy as np
 import pytest
 
-from zoo.catalogue import catalogue
 from zoo.cli import run
 from zoo.data import build_dataset
 from zoo.errors import InputError
+from zoo.registry.catalogue import catalogue
 from zoo.reproduce import PAPER, TABLES, reproduce, select_cells
 from zoo.reproduce.cell import LOG_PROB, RECORD, _train
 from zoo.reproduce.cells import ensemble_of

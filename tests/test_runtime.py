@@ -13,8 +13,6 @@ import torch
 from export_cases import CASES, exports
 from scipy import stats
 
-from zoo.checkpoint import load_model
-from zoo.condition_range import MARGIN
 from zoo.data import Dataset
 from zoo.errors import ChecksumError, InputError
 from zoo.export.wrappers import PARAMS
@@ -25,6 +23,8 @@ from zoo.runtime import (
     check_manifest,
     timings,
 )
+from zoo.runtime.condition_range import MARGIN
+from zoo.training.checkpoint import load_model
 
 
 @pytest.fixture(scope="module")
@@ -182,7 +182,7 @@ model = zoo.runtime.DensityModel.load(sys.argv[1])
 x = np.zeros((3, *model.condition_shape), np.float32)
 eps = np.zeros((3, model.K), np.float32)
 print(model.log_prob(x, eps).shape, model.sample(x, 4, seed=0).shape)
-from zoo.bench import bench
+from zoo.export.bench import bench
 
 print(bench(sys.argv[1], seconds=0.001)["torch_skipped"])
 heavy = sorted(k for k in sys.modules if k.split(".")[0] in {"torch", "onnx"})

@@ -13,8 +13,8 @@ from zoo.cli import run as run_command
 from zoo.data import Dataset, build_dataset, load_recipe
 from zoo.data import stream as streaming
 from zoo.data.stream import ShuffleBuffer, rebatch, stream_shards
-from zoo.train import TrainConfig, train
-from zoo.train_input import Moments, StreamedRows, split_files
+from zoo.training.input import Moments, StreamedRows, split_files
+from zoo.training.train import TrainConfig, train
 
 QUICKSTART = Path(__file__).parent.parent / "datasets" / "quickstart.toml"
 # The discretized family is bounded: streaming drops the rows outside the bounds as it reads.
@@ -243,9 +243,9 @@ def test_a_fixed_family_fits_the_same_residuals_streamed(sharded, tmp_path):
 
 
 def test_eval_reads_the_split_shard_by_shard_as_if_whole(sharded, tmp_path):
-    from zoo.checkpoint import load_model
-    from zoo.evaluate import TRUTH_KEYS, evaluate_run, numpy_log_prob, split_log_prob
     from zoo.metrics import evaluate
+    from zoo.training.checkpoint import load_model
+    from zoo.training.evaluate import TRUTH_KEYS, evaluate_run, numpy_log_prob, split_log_prob
 
     run = train(sharded, "gmm", out=tmp_path / "run", config=STREAMED, progress=False).folder
     metrics = evaluate_run(run, plots=False, calibration_rows=300)

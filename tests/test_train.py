@@ -13,11 +13,11 @@ import torch
 from safetensors.torch import save_file
 
 from zoo import train as training
-from zoo.checkpoint import load_model
 from zoo.data import build_dataset, load_recipe
 from zoo.errors import InputError
 from zoo.models import FAMILIES
-from zoo.train import TrainConfig, TrainingDiverged, learning_rate, train
+from zoo.training.checkpoint import load_model
+from zoo.training.train import TrainConfig, TrainingDiverged, learning_rate, train
 
 QUICKSTART = Path(__file__).parent.parent / "datasets" / "quickstart.toml"
 FAST = TrainConfig(max_epochs=6, batch_size=256, learning_rate=3e-3, warmup_epochs=1, patience=6)
@@ -202,7 +202,8 @@ def test_two_gloo_processes_match_one(quickstart, tmp_path, streamed):
 
 
 def test_safetensors_header_lengths_are_not_mistaken_for_pickles(tmp_path):
-    from zoo.checkpoint import CHECKPOINT_FORMAT, _load_tensors
+    from zoo.core.run_folder import CHECKPOINT_FORMAT
+    from zoo.training.checkpoint import _load_tensors
 
     # The first byte of a safetensors file is the low byte of its header length: 0x80 ('\x80',
     # pickle's PROTO opcode) and 0x50 0x4B ('PK', a zip) occur for some header sizes.
@@ -242,7 +243,7 @@ def test_split_statistics_by_blocks_equal_numpys(monkeypatch, pooled):
 def test_rows_outside_the_bounds_are_dropped_in_place_and_in_order(monkeypatch):
     import zoo.models.base as base
     from zoo.models import DataSpec
-    from zoo.train import _keep_inside
+    from zoo.training.train import _keep_inside
 
     monkeypatch.setattr(base, "BLOCK_VALUES", 12)
     rng = np.random.default_rng(1)

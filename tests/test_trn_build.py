@@ -10,9 +10,9 @@ import pytest
 from PIL import Image
 
 from zoo.cli import run
+from zoo.core.files import sha256_file
 from zoo.data import Dataset, build_dataset, load_recipe
 from zoo.errors import InputError
-from zoo.files import sha256_file
 from zoo.trn import CLASSES, TERRAINS
 
 TINY = Path(__file__).parent.parent / "datasets" / "trn-tiny.toml"

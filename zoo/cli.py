@@ -14,8 +14,8 @@ from typing import Annotated, Any
 import typer
 from rich.console import Console
 
+from zoo.core.interrupt import Interrupted, stop_on_signals
 from zoo.errors import InputError
-from zoo.interrupt import Interrupted, stop_on_signals
 
 app = typer.Typer(
     add_completion=False,
@@ -152,7 +152,7 @@ def train_command(
     root: RootOption = Path("datasets"),
 ) -> None:
     r"""Train a model family on a built dataset (torchrun-ready)."""
-    from zoo.train import TrainConfig, train
+    from zoo.training.train import TrainConfig, train
 
     options = {
         "width": width,
@@ -197,7 +197,7 @@ def eval_command(
     root: RootOption = Path("datasets"),
 ) -> None:
     r"""Score a trained run: NLL, gap to the true density, Hellinger, calibration, PNGs."""
-    from zoo.evaluate import evaluate_run, metrics_table
+    from zoo.training.evaluate import evaluate_run, metrics_table
 
     metrics = evaluate_run(run, data=data, split=split, json_path=json, root=root)
     console.print(metrics_table(metrics))
@@ -240,7 +240,7 @@ def ensemble_command(
     ] = None,
 ) -> None:
     r"""Combine finished runs into an ensemble run, which eval, export and fly take."""
-    from zoo.ensemble import make_ensemble
+    from zoo.training.ensemble import make_ensemble
 
     result = make_ensemble(runs, out, weights=weights, model_id=model_id)
     members = ", ".join(f"{nll:.4f}" for nll in result.member_val_nll)
@@ -270,8 +270,8 @@ def bench_command(
 ) -> None:
     r"""Time every graph: the runtime against the bare session and torch eager, batch 1 and
     1,024, the floor, a TRN frame and the loaded model's memory."""
-    from zoo.bench import bench, bench_table, thread_sweep, thread_table
-    from zoo.files import write_json
+    from zoo.core.files import write_json
+    from zoo.export.bench import bench, bench_table, thread_sweep, thread_table
 
     results = bench(export, threads=threads, torch_eager=torch, seconds=seconds)
     console.print(bench_table(results))
@@ -324,7 +324,7 @@ def card_command(
     out: Annotated[Path | None, typer.Option(help="Card file [cards/models/<id>.md].")] = None,
 ) -> None:
     r"""Write the model card of a run, from its files (and its export's)."""
-    from zoo.card import write_model_card
+    from zoo.registry.card import write_model_card
 
     for path in write_model_card(run_dir, export=export, out=out):
         console.print(f"wrote {path}")
@@ -348,7 +348,12 @@ def models_command(
     ] = None,
 ) -> None:
     r"""List a registry's models (family, data, test NLL, latency, size, cached versions)."""
-    from zoo.catalogue import catalogue, catalogue_table, registry_catalogue, registry_table
+    from zoo.registry.catalogue import (
+        catalogue,
+        catalogue_table,
+        registry_catalogue,
+        registry_table,
+    )
 
     if local is not None:
         console.print(catalogue_table(catalogue(local), local))
@@ -446,14 +451,14 @@ def quickstart(
 ) -> None:
     r"""The main job: build the quickstart data, train a gmm, evaluate it against the truth,
     export it to ONNX and bench it; then fly the shipped TRN models in a particle filter."""
-    from zoo.bench import bench, bench_table
-    from zoo.checkpoint import CONFIG
+    from zoo.core.files import write_json
+    from zoo.core.run_folder import CONFIG
     from zoo.data import build_dataset, load_recipe
     from zoo.data.info import summary_table
-    from zoo.evaluate import evaluate_run, metrics_table
     from zoo.export import export_run, parity_table
-    from zoo.files import write_json
-    from zoo.train import TrainConfig, train
+    from zoo.export.bench import bench, bench_table
+    from zoo.training.evaluate import evaluate_run, metrics_table
+    from zoo.training.train import TrainConfig, train
 
     result = build_dataset(load_recipe(recipe), root=out / "datasets", workers=2, cards_dir=None)
     console.print(summary_table(result.folder))

@@ -3,25 +3,23 @@ r"""``zoo build-data``: a recipe becomes versioned, checksummed HDF5 shards and 
 __all__ = ["BuildResult", "ShardJob", "build_dataset", "plan_jobs"]
 
 import json
-import multiprocessing
 import shutil
-import sys
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from zoo.claim import CLAIM, claim
+from zoo.core.claim import CLAIM, claim
+from zoo.core.files import write_json
+from zoo.core.interrupt import Interrupted
+from zoo.core.pool import task_pool
 from zoo.data.card import write_dataset_card
 from zoo.data.manifest import MANIFEST, RECIPE_RECORD, make_manifest
 from zoo.data.recipe import SPLITS, Recipe
 from zoo.data.shards import ShardInfo, read_shard_info, write_shard
 from zoo.data.sources import RowSource, open_source
 from zoo.errors import InputError
-from zoo.files import write_json
-from zoo.interrupt import Interrupted, init_worker, run_in_worker, stop_pool
 
 
 @dataclass(frozen=True)
@@ -85,12 +83,12 @@ def build_dataset(
     Shards already on disk are kept, so a re-run finishes an interrupted build. With
     ``shard = (i, n)`` only every n-th shard starting at i is built, as one task of an array job;
     whichever task finds all shards present writes the manifest, last and atomically. Each
-    shard job claims the folder for itself (:func:`zoo.claim.claim`): the same job started
+    shard job claims the folder for itself (:func:`zoo.core.claim.claim`): the same job started
     twice is refused, other shard jobs share the folder.
 
-    Stopped (:class:`zoo.interrupt.Interrupted`, or :class:`KeyboardInterrupt`), the build
+    Stopped (:class:`zoo.core.interrupt.Interrupted`, or :class:`KeyboardInterrupt`), the build
     hands out no more shards, stops its workers and removes their partial files; it raises
-    the stop again, an :class:`~zoo.interrupt.Interrupted` saying how many shards are done. A
+    the stop again, an :class:`~zoo.core.interrupt.Interrupted` saying how many shards are done. A
     re-run resumes.
 
     Arguments:
@@ -201,8 +199,7 @@ def _check_against_previous(folder: Path, manifest: dict) -> None:
 _worker_state: dict[str, object] = {}
 
 
-def _init_worker(folder: Path, recipe: Recipe, source: RowSource) -> None:
-    init_worker()
+def _set_worker_state(folder: Path, recipe: Recipe, source: RowSource) -> None:
     _worker_state.update(folder=folder, recipe=recipe, source=source)
 
 
@@ -239,38 +236,30 @@ def _write_shards(
         transient=False,
     )
     infos = {}
+
+    def remove_partials(workers: list[int]) -> None:
+        for pid in workers:
+            for partial in folder.glob(f"*.partial-{pid}"):
+                partial.unlink(missing_ok=True)
+
     try:
-        if workers == 1 or len(jobs) <= 1:
-            _worker_state.update(folder=folder, recipe=recipe, source=source)
-            with bar:
-                task = bar.add_task("build", total=total)
-                for job in jobs:
-                    infos[job.file] = _run_job(job)
-                    bar.advance(task, job.stop - job.start)
-            return infos
-        # The pool is forked before the progress bar starts its thread, and the workers
-        # inherit the source rather than rebuild it.
-        context = multiprocessing.get_context("fork" if sys.platform == "linux" else None)
-        pool = ProcessPoolExecutor(
-            max_workers=min(workers, len(jobs)),
-            mp_context=context,
-            initializer=_init_worker,
-            initargs=(folder, recipe, source),
-        )
-        try:
-            futures = {pool.submit(run_in_worker, _run_job, job): job for job in jobs}
-            with bar:
-                task = bar.add_task("build", total=total)
-                for future in as_completed(futures):
-                    job = futures[future]
-                    infos[job.file] = future.result()
-                    bar.advance(task, job.stop - job.start)
-        except BaseException:
-            for pid in stop_pool(pool):
-                for partial in folder.glob(f"*.partial-{pid}"):
-                    partial.unlink(missing_ok=True)
-            raise
-        pool.shutdown()
+        # Forked workers inherit the source rather than rebuild it.
+        with (
+            task_pool(
+                _run_job,
+                jobs,
+                workers,
+                setup=_set_worker_state,
+                setup_args=(folder, recipe, source),
+                fork=True,
+                on_stop=remove_partials,
+            ) as finished,
+            bar,
+        ):
+            task = bar.add_task("build", total=total)
+            for job, info in finished:
+                infos[job.file] = info
+                bar.advance(task, job.stop - job.start)
         return infos
     except OSError as error:
         raise InputError(f"cannot write shards in {folder}: {error}") from None

@@ -10,10 +10,10 @@ from typing import Any
 import h5py
 import numpy as np
 
+from zoo.core.files import sha256_file
 from zoo.data.manifest import read_manifest
 from zoo.data.recipe import SPLITS
 from zoo.errors import ChecksumError, InputError
-from zoo.files import sha256_file
 
 
 def resolve_dataset(ref: str | Path, root: Path = Path("datasets")) -> Path:

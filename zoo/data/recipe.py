@@ -11,8 +11,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from zoo.core.files import read_toml, sha256_file
 from zoo.errors import InputError
-from zoo.files import read_toml, sha256_file
 from zoo.sim import DEFAULT_BOUNDS, IMAGE_RANGES, SGEDRanges
 from zoo.trn import TRNConfig
 

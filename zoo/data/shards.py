@@ -15,7 +15,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from zoo.files import partial_path, sha256_file
+from zoo.core.files import partial_path, sha256_file
 
 SCHEMA_VERSION = 1
 CHUNK_BYTES = 1 << 18

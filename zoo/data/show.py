@@ -9,9 +9,9 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from zoo.core.files import partial_path
 from zoo.data.dataset import Dataset
 from zoo.errors import InputError
-from zoo.files import partial_path
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes

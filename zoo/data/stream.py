@@ -44,9 +44,9 @@ from typing import Any
 import h5py
 import numpy as np
 
+from zoo.core.files import sha256_file
 from zoo.data.shards import CHUNK_BYTES
 from zoo.errors import ChecksumError
-from zoo.files import sha256_file
 
 BLOCK_BYTES = 4 << 20
 BUFFER_BYTES = 256 << 20

@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from zoo.files import partial_path
+from zoo.core.files import partial_path
 
 # The figure's background needs no more than about this many map pixels a side.
 _MAP_PIXELS = 1024

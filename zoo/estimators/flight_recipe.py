@@ -52,9 +52,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from zoo.core.files import read_toml
 from zoo.errors import InputError
 from zoo.estimators.terrain_map import TerrainMap
-from zoo.files import read_toml
 from zoo.trn import TERRAINS, CameraEffects, TRNConfig
 from zoo.trn.config import DEFAULT_TERRAIN_WEIGHTS
 

@@ -40,7 +40,9 @@ from typing import Any
 import numpy as np
 
 import zoo
-from zoo.claim import claim
+from zoo.core.claim import claim
+from zoo.core.files import write_json
+from zoo.core.machine import describe_machine
 from zoo.errors import InputError
 from zoo.estimators.fix import FixSearch, frame_fix
 from zoo.estimators.flight import Flight, Observation
@@ -55,8 +57,6 @@ from zoo.estimators.navigation import (
     textureless_stretches,
 )
 from zoo.estimators.particle_filter import ParticleFilter
-from zoo.files import write_json
-from zoo.machine import describe_machine
 from zoo.runtime import DensityModel
 
 FLIGHT_FORMAT = "aleatoric-zoo/flight/2"

@@ -20,9 +20,11 @@ import numpy as np
 import onnxruntime as ort
 import torch
 
-from zoo.checkpoint import MODEL, load_config, load_model
-from zoo.claim import CLAIM, claim
-from zoo.condition_range import ConditionRange
+from zoo.training.checkpoint import load_model
+
+from zoo.core.run_folder import MODEL, load_config
+from zoo.core.claim import CLAIM, claim
+from zoo.runtime.condition_range import ConditionRange
 from zoo.data import Dataset
 from zoo.errors import InputError
 from zoo.export.manifest import (
@@ -46,9 +48,9 @@ from zoo.export.parity import (
 from zoo.export.test_data import TEST_DATA, read_test_data, write_test_data
 from zoo.export.weights import WEIGHTS, share_weights
 from zoo.export.wrappers import GraphSpec, graph_specs
-from zoo.files import sha256_file, write_json
+from zoo.core.files import sha256_file, write_json
 from zoo.models import DensityModel
-from zoo.runtime import READABLE_FORMATS
+from zoo.runtime.model import READABLE_FORMATS
 
 TEST_ROWS = 8
 r"""Evaluations in each graph's test data set."""
@@ -149,7 +151,7 @@ def _probe(
 
 
 def condition_range(config: dict[str, Any], image: bool) -> dict[str, Any] | None:
-    r"""The range of the run's training conditions (:mod:`zoo.condition_range`), read shard
+    r"""The range of the run's training conditions (:mod:`zoo.runtime.condition_range`), read shard
     by shard from its dataset; ``None`` where that dataset is no longer where it was trained,
     or is another build of it."""
     dataset = config.get("dataset", {})

@@ -26,7 +26,7 @@ from rich.table import Table
 import zoo
 from zoo.export.wrappers import GraphSpec, TensorSpec
 from zoo.models import DensityModel
-from zoo.runtime import EXPORT_FORMAT, MANIFEST
+from zoo.runtime.model import EXPORT_FORMAT, MANIFEST
 
 
 

@@ -22,7 +22,7 @@ from typing import Any
 import onnx
 from onnx import TensorProto
 
-from zoo.files import sha256_file
+from zoo.core.files import sha256_file
 
 WEIGHTS = "weights.bin"
 MIN_BYTES = 1024

@@ -21,8 +21,8 @@ import warnings
 from pathlib import Path
 from typing import Any
 
+from zoo.core.files import sha256_file
 from zoo.errors import ChecksumError, InputError
-from zoo.files import sha256_file
 from zoo.registry.index import (
     RegistryUnreachable,
     default_registry,

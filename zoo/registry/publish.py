@@ -16,11 +16,11 @@ import shutil
 from pathlib import Path
 from typing import Any
 
-from zoo.catalogue import describe_export
+from zoo.core.files import sha256_file, write_json
 from zoo.errors import InputError
-from zoo.files import sha256_file, write_json
+from zoo.registry.catalogue import describe_export
 from zoo.registry.index import INDEX, INDEX_FORMAT, check_index, is_url, parse_spec
-from zoo.runtime import MANIFEST
+from zoo.runtime.model import MANIFEST
 
 
 def summary(export: Path) -> dict[str, Any]:

@@ -19,10 +19,10 @@ from typing import Any
 import numpy as np
 
 import zoo
-from zoo.checkpoint import CONFIG, training_finished
-from zoo.claim import claim
+from zoo.core.claim import claim
+from zoo.core.files import write_json
+from zoo.core.run_folder import CONFIG, training_finished
 from zoo.errors import InputError
-from zoo.files import write_json
 from zoo.reproduce.cells import Cell
 
 RECORD = "reproduce.json"
@@ -43,8 +43,8 @@ class CellTask:
         folder: The cell's run folder; its export goes to ``folder/export``.
         cards: The folder of model cards.
         training: The cell's training settings, with ``--quick``'s applied.
-        evaluation: Options of :func:`zoo.evaluate.evaluate_run`.
-        bench_seconds: Time per engine that :func:`zoo.bench.bench` spends on each graph.
+        evaluation: Options of :func:`zoo.training.evaluate.evaluate_run`.
+        bench_seconds: Time per engine that :func:`zoo.export.bench.bench` spends on each graph.
         bench_torch: Whether the bench times torch eager beside onnxruntime.
         bench_memory: Whether the bench measures the loaded model's memory.
     """
@@ -118,7 +118,7 @@ def _run(task: CellTask) -> dict[str, Any]:
 def _train(task: CellTask) -> dict[str, Any]:
     r"""Trains the cell's run (an ensemble's members, then the ensemble of them), resumes it,
     or keeps it where it is finished."""
-    from zoo.train import TrainConfig
+    from zoo.training.train import TrainConfig
 
     cell = task.cell
     if not cell.seeds:
@@ -136,7 +136,7 @@ def _train(task: CellTask) -> dict[str, Any]:
 
 def _train_run(task: CellTask, folder: Path, family: str, config: Any, model_id: str) -> None:
     r"""Trains one run of the cell into ``folder``, resuming it or keeping it if finished."""
-    from zoo.train import train
+    from zoo.training.train import train
 
     resume = False
     if (folder / CONFIG).exists():
@@ -162,7 +162,7 @@ def _train_run(task: CellTask, folder: Path, family: str, config: Any, model_id:
 
 def _combine(task: CellTask, members: list[Path]) -> None:
     r"""The equal-weight ensemble of the members in the cell's folder, kept if it is there."""
-    from zoo.ensemble import make_ensemble
+    from zoo.training.ensemble import make_ensemble
 
     if (task.folder / CONFIG).exists():
         run = json.loads((task.folder / CONFIG).read_text())
@@ -208,12 +208,12 @@ def _trained(folders: list[Path]) -> dict[str, Any]:
 
 def _evaluate(task: CellTask, steps: dict[str, float]) -> dict[str, Any]:
     r"""Scores, exports, times and describes the cell's run; records each step's seconds."""
-    from zoo.bench import bench
-    from zoo.card import write_model_card
-    from zoo.checkpoint import load_model
     from zoo.data import Dataset
-    from zoo.evaluate import evaluate_run, split_log_prob
     from zoo.export import export_run
+    from zoo.export.bench import bench
+    from zoo.registry.card import write_model_card
+    from zoo.training.checkpoint import load_model
+    from zoo.training.evaluate import evaluate_run, split_log_prob
 
     run, export = task.folder, task.folder / "export"
     start = time.perf_counter()

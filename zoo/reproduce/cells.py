@@ -23,7 +23,8 @@ class Cell:
         name: The row, unique within the column: the family, or the family and what sets it
             apart (``gmm-k3``, ``discretized-63``).
         family: The family id of :data:`zoo.models.FAMILIES`.
-        training: The :class:`zoo.train.TrainConfig` settings that differ from its defaults.
+        training: The :class:`zoo.training.train.TrainConfig` settings that differ from its
+            defaults.
         hyperparameters: The family's constructor options.
         paper_row: The paper's row this cell stands beside, if any.
         note: What the row is, for the table.
@@ -88,7 +89,7 @@ class Table:
         title: The paper's caption.
         columns: The datasets, in the paper's order.
         cells: Every cell of every column.
-        evaluation: Options of :func:`zoo.evaluate.evaluate_run` for every cell.
+        evaluation: Options of :func:`zoo.training.evaluate.evaluate_run` for every cell.
     """
 
     name: str

@@ -11,20 +11,19 @@ __all__ = [
 
 import dataclasses
 import json
-import multiprocessing
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import zoo
+from zoo.core.files import write_json
+from zoo.core.interrupt import Interrupted
+from zoo.core.machine import describe_machine
+from zoo.core.pool import task_pool
 from zoo.data import build_dataset, load_recipe
 from zoo.data.recipe import Recipe
 from zoo.errors import InputError
-from zoo.files import write_json
-from zoo.interrupt import Interrupted, init_worker, run_in_worker, stop_pool
-from zoo.machine import describe_machine
 from zoo.reproduce.cell import CellTask, read_record, run_cell
 from zoo.reproduce.cells import TABLES, Cell, Table
 from zoo.reproduce.tables import table_json, table_markdown
@@ -246,7 +245,7 @@ def _merged_rows(
 def _calibration_figures(result: dict[str, Any], results: Path) -> dict[str, str]:
     r"""One reliability diagram per column of every model that has a calibration; the PNGs'
     names by column."""
-    from zoo.plots import plot_calibration_curves
+    from zoo.metrics.plots import plot_calibration_curves
 
     figures = {}
     for column, data in result["columns"].items():
@@ -285,26 +284,9 @@ def _run(tasks: list[CellTask], workers: int) -> None:
 
     with Progress() as progress:
         bar = progress.add_task("cells", total=len(tasks))
-        if workers == 1 or len(tasks) <= 1:
-            for task in tasks:
-                run_cell(task)
-                progress.advance(bar)
-            return
         # One cell per worker process, started fresh. On a stop or an error the pool is
         # stopped at once: each worker ends its cell with its checkpoints whole, and a rerun
         # resumes it.
-        pool = ProcessPoolExecutor(
-            min(workers, len(tasks)),
-            mp_context=multiprocessing.get_context("spawn"),
-            initializer=init_worker,
-            max_tasks_per_child=1,
-        )
-        try:
-            futures = [pool.submit(run_in_worker, run_cell, task) for task in tasks]
-            for future in as_completed(futures):
-                future.result()
+        with task_pool(run_cell, tasks, workers, fresh_workers=True) as finished:
+            for _ in finished:
                 progress.advance(bar)
-        except BaseException:
-            stop_pool(pool)
-            raise
-        pool.shutdown()

@@ -20,9 +20,9 @@ from pathlib import Path
 from typing import Any
 
 from zoo.errors import InputError
-from zoo.runtime import MANIFEST, check_manifest
+from zoo.runtime.model import MANIFEST, check_manifest
 
-# The NLL entry of a card's model-index, as zoo.card writes it.
+# The NLL entry of a card's model-index, as zoo.registry.card writes it.
 _NLL = re.compile(r"\{type: nll, value: ([^,]+),")
 
 

@@ -19,20 +19,21 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
-from zoo.checkpoint import load_config, load_model
-from zoo.claim import claim
+from zoo.core.claim import claim
+from zoo.core.files import write_json
+from zoo.core.run_folder import METRICS, load_config
 from zoo.data import Dataset
 from zoo.errors import InputError
-from zoo.files import write_json
 from zoo.metrics import epistemic_summary, evaluate
 from zoo.metrics.sampled import DEFAULT_SAMPLES
 from zoo.models import DensityModel
+from zoo.training.checkpoint import load_model
 
 if TYPE_CHECKING:
     from rich.table import Table
 
 TRUTH_KEYS = ("weight", "loc", "scale", "skew", "kurtosis", "rotation", "log_prob")
-METRICS = "metrics.json"
+
 EPISTEMIC = "epistemic.npy"
 r"""An ensemble's epistemic score of every row of the split ``zoo eval`` scored, in its order."""
 EPISTEMIC_SAMPLES = 64
@@ -218,7 +219,7 @@ def _evaluate(
     if json_path is not None:
         write_json(Path(json_path), metrics)
     if plots and model.K <= 2:
-        from zoo.plots import plot_calibration, plot_densities
+        from zoo.metrics.plots import plot_calibration, plot_densities
 
         if metrics.get("calibration"):
             plot_calibration(metrics["calibration"], run / "calibration.png")

@@ -16,19 +16,13 @@ from pathlib import Path
 import torch
 
 import zoo
-from zoo.checkpoint import (
-    CHECKPOINT_FORMAT,
-    CONFIG,
-    load_config,
-    load_model,
-    save_model,
-    training_finished,
-)
-from zoo.claim import claim
+from zoo.core.claim import claim
+from zoo.core.run_folder import CHECKPOINT_FORMAT, CONFIG, LOG, load_config, training_finished
 from zoo.data import Dataset
 from zoo.errors import InputError
 from zoo.models.ensemble import Ensemble
-from zoo.train import LOG, eval_batch
+from zoo.training.checkpoint import load_model, save_model
+from zoo.training.train import eval_batch
 
 WEIGHTS = ("equal", "fitted")
 r"""How the members are weighted: equally, or by EM on the validation split."""

@@ -14,7 +14,7 @@ no ``sample`` graph (its Gamma variates' shapes depend on the condition): the ru
 it exactly from ``params.onnx`` with :class:`zoo.sim.MMSGED`, and its samples agree with the
 torch model's in distribution only.
 
-Conditions unlike the training data are flagged (:mod:`zoo.condition_range`): where the
+Conditions unlike the training data are flagged (:mod:`zoo.runtime.condition_range`): where the
 export records the training conditions' range, every call that takes conditions scores them,
 and the model's ``out_of_range`` policy says what a condition beyond it gets: ``"warn"`` (once
 per model, the default), ``"raise"`` or ``"ignore"``.
@@ -45,9 +45,9 @@ from typing import Any
 import numpy as np
 import onnxruntime as ort
 
-from zoo.binding import BOUND_ELEMENTS, BoundCall
-from zoo.condition_range import MARGIN, ConditionRange
 from zoo.errors import ChecksumError, InputError
+from zoo.runtime.binding import BOUND_ELEMENTS, BoundCall
+from zoo.runtime.condition_range import MARGIN, ConditionRange
 
 OUT_OF_RANGE_POLICIES = ("warn", "raise", "ignore")
 r"""What a condition beyond the training range gets: a warning (once per model), an error,
@@ -83,7 +83,7 @@ _BOUND_GRAPHS = {
     "params": ("condition",),
     "bin_probs": ("condition",),
 }
-r"""The graphs whose repeated small calls go through bound buffers (:mod:`zoo.binding`),
+r"""The graphs whose repeated small calls go through bound buffers (:mod:`zoo.runtime.binding`),
 with their inputs in the order the methods pass them."""
 _BOUND_SHAPES = 8
 r"""The input shapes a thread keeps bound per graph: an estimator repeats a few."""
@@ -462,8 +462,8 @@ class DensityModel:
     def out_of_range(self, x: Any) -> np.ndarray:
         r"""How far each condition :math:`(B, *C)` lies outside the training data
         :math:`(B,)`: in widths of the training range beyond it of its farthest summary
-        feature, 0 inside (:class:`~zoo.condition_range.ConditionRange`); a
-        condition is flagged beyond :data:`~zoo.condition_range.MARGIN`.
+        feature, 0 inside (:class:`~zoo.runtime.condition_range.ConditionRange`); a
+        condition is flagged beyond :data:`~zoo.runtime.condition_range.MARGIN`.
 
         Raises:
             InputError: The export records no range of its training conditions.

@@ -18,6 +18,7 @@ import torch
 from torch import Tensor
 from torch.utils.data import DataLoader
 
+from zoo.core.interrupt import init_worker
 from zoo.data import Dataset
 from zoo.data.stream import (
     BlockKey,
@@ -33,7 +34,6 @@ from zoo.data.stream import (
     stream_blocks,
     stream_shards,
 )
-from zoo.interrupt import init_worker
 
 Share = tuple[Tensor, Tensor, int]
 r"""This process's conditions and residuals of a step, and the rows of the global batch."""

@@ -1,19 +1,15 @@
 r"""Checkpoints: ``model.safetensors`` (weights only) and ``config.json``; nothing is unpickled.
 
-A run folder holds the best model (``model.safetensors``), the state to resume from
-(``last.safetensors`` with the optimizer's tensors, ``last.json`` with the rest) and
-``config.json``, which says how to rebuild the model and which dataset it was trained on.
+The files of a run folder, and reading its configuration without torch, are
+:mod:`zoo.core.run_folder`'s.
 """
 
 __all__ = [
-    "CHECKPOINT_FORMAT",
     "build_model",
-    "load_config",
     "load_model",
     "load_state",
     "save_model",
     "save_state",
-    "training_finished",
 ]
 
 import json
@@ -25,16 +21,10 @@ import torch
 from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
 
+from zoo.core.files import partial_path, write_json
+from zoo.core.run_folder import CHECKPOINT_FORMAT, CONFIG, LAST, LAST_STATE, MODEL, load_config
 from zoo.errors import InputError
-from zoo.files import partial_path, write_json
 from zoo.models import DataSpec, DensityModel, family_class
-
-CHECKPOINT_FORMAT = "aleatoric-zoo/checkpoint/1"
-CONFIG = "config.json"
-MODEL = "model.safetensors"
-LAST = "last.safetensors"
-LAST_STATE = "last.json"
-PICKLE_SUFFIXES = (".pt", ".pth", ".ckpt", ".pkl", ".bin")
 
 
 def _save_tensors(path: Path, tensors: dict[str, torch.Tensor]) -> None:
@@ -80,45 +70,6 @@ def save_model(
     r"""Writes the model's weights and, beside them, ``config.json``."""
     _save_tensors(folder / name, model.state_dict())
     write_json(folder / CONFIG, config)
-
-
-def load_config(folder: Path) -> dict[str, Any]:
-    r"""Reads and checks a run folder's ``config.json``.
-
-    Raises:
-        InputError: The folder is not a run of this project.
-    """
-    folder = Path(folder)
-    for suffix in PICKLE_SUFFIXES:
-        if any(folder.glob(f"*{suffix}")) and not (folder / MODEL).exists():
-            raise InputError(
-                f"{folder} holds a {suffix} file: pickled checkpoints are never loaded"
-            )
-    path = folder / CONFIG
-    try:
-        config = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise InputError(f"{folder} is not a trained run folder (no {CONFIG})") from None
-    except (OSError, json.JSONDecodeError) as error:
-        raise InputError(f"cannot read {path}: {error}") from None
-    if not isinstance(config, dict) or config.get("format") != CHECKPOINT_FORMAT:
-        raise InputError(f"{path} is not an aleatoric-zoo run configuration")
-    return config
-
-
-def training_finished(folder: Path) -> bool:
-    r"""Whether a run folder's training reached its end: the last epoch of its schedule or an
-    early stop (a non-finite loss stops a run before either). A family with nothing to train is
-    finished once it is fitted."""
-    folder = Path(folder)
-    training = load_config(folder)["training"]
-    try:
-        state = json.loads((folder / LAST_STATE).read_text())
-    except (OSError, ValueError):
-        return (folder / MODEL).exists() and not (folder / "last.safetensors").exists()
-    return (
-        state["epoch"] >= training["max_epochs"] or state["stale_epochs"] >= training["patience"]
-    )
 
 
 def build_model(config: dict[str, Any]) -> DensityModel:

@@ -41,10 +41,10 @@ import onnxruntime as ort
 from rich.table import Table
 
 import zoo
-from zoo.condition_range import MARGIN
+from zoo.runtime.condition_range import MARGIN
 from zoo.errors import InputError
-from zoo.files import sha256_file
-from zoo.machine import describe_machine
+from zoo.core.files import sha256_file
+from zoo.core.machine import describe_machine
 from zoo.runtime import DensityModel, timings
 
 BENCH_FORMAT = "aleatoric-zoo/bench/2"
@@ -85,7 +85,7 @@ def _torch_model(manifest: dict[str, Any]) -> tuple[Any, str]:
     try:
         import torch
 
-        from zoo.checkpoint import load_model
+        from zoo.training.checkpoint import load_model
     except ImportError:
         return None, "torch is not installed"
     try:
@@ -401,8 +401,8 @@ def _floor(threads: int, seconds: float) -> dict[str, Any]:
     r"""An identity graph's batch-1 call in the runtime's session options, bare
     (``InferenceSession.run``) and through a bound call (IO binding): what no call of a graph
     goes below."""
-    from zoo.binding import BoundCall
-    from zoo.runtime import _session
+    from zoo.runtime.binding import BoundCall
+    from zoo.runtime.model import _session
 
     session = _session(IDENTITY_GRAPH, Path("identity.onnx"), threads, {})
     x = np.zeros((1, 2), np.float32)

@@ -6,7 +6,7 @@ a JSONL log, and a guard that stops on a non-finite loss and keeps the last good
 Under ``torchrun`` each process takes an equal share of every global batch and gradients are
 averaged with gloo, so N processes compute what one process computes on the same global batch.
 
-A split larger than the memory budget streams from its shards (:mod:`zoo.train_input`): each
+A split larger than the memory budget streams from its shards (:mod:`zoo.training.input`): each
 process reads its own shards, and memory does not grow with the data.
 """
 
@@ -29,27 +29,20 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from torch import Tensor
 
 import zoo
-from zoo.checkpoint import (
-    CHECKPOINT_FORMAT,
-    CONFIG,
-    LAST_STATE,
-    load_config,
-    load_state,
-    save_model,
-    save_state,
-)
-from zoo.claim import claim
+from zoo.core.claim import claim
+from zoo.core.files import sha256_file
+from zoo.core.interrupt import Interrupted, deferred_signals
+from zoo.core.run_folder import CHECKPOINT_FORMAT, CONFIG, LAST_STATE, LOG, load_config
 from zoo.data import Dataset
 from zoo.errors import InputError
-from zoo.files import sha256_file
-from zoo.interrupt import Interrupted, deferred_signals
 from zoo.models import DataSpec, DensityModel, family_class
 from zoo.models.base import block_rows
-from zoo.train_input import MemoryRows, StreamedRows, split_bytes, split_files
+from zoo.training.checkpoint import load_state, save_model, save_state
+from zoo.training.input import MemoryRows, StreamedRows, split_bytes, split_files
 
 Rows = MemoryRows | StreamedRows
 
-LOG = "train_log.jsonl"
+
 EVAL_BATCH = 8192
 r"""Rows a scoring batch takes at most."""
 EVAL_VALUES = 1 << 21

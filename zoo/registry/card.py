@@ -20,12 +20,10 @@ import struct
 from pathlib import Path
 from typing import Any
 
-from zoo.checkpoint import MODEL, load_config, training_finished
+from zoo.core.files import partial_path
+from zoo.core.run_folder import LOG, METRICS, MODEL, load_config, training_finished
 from zoo.errors import InputError
-from zoo.evaluate import METRICS
-from zoo.files import partial_path
-from zoo.runtime import MANIFEST, check_manifest
-from zoo.train import LOG
+from zoo.runtime.model import MANIFEST, check_manifest
 
 README = "README.md"
 r"""The card's name in an export folder, which makes the folder a model repository."""
