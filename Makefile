@@ -5,7 +5,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint bench data pretrained
+.PHONY: demo test test-all test-slow docs lint bench data pretrained
 
 $(STAMP): pyproject.toml
 	python3 -m venv $(VENV)
@@ -17,8 +17,19 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(VENV)/bin/zoo quickstart
 
+# The fast tier: every command and every family, under 5 minutes on two cores. test-all adds
+# the tests marked slow (subprocesses, interrupts, torchrun, end-to-end reproduce, large builds).
 test: $(STAMP) lint
-	$(PY) -m pytest
+	$(PY) -m pytest -n auto --dist loadfile -m "not slow"
+
+test-all: $(STAMP) lint
+	$(PY) -m pytest -n auto --dist loadfile
+
+test-slow: $(STAMP)
+	$(PY) -m pytest -n auto --dist loadfile -m slow
+
+docs: $(STAMP)
+	$(PY) -m mkdocs build --strict --site-dir site
 
 lint: $(STAMP)
 	$(PY) -m ruff check .

@@ -2,11 +2,15 @@
 
 Export traces every graph with the dynamo exporter (seconds each, in one thread), so the test
 modules of the export, the runtime and the bench share one set of exports through
-:func:`exports`, made by two processes.
+:func:`exports`, made by two processes. Under pytest-xdist the workers of a session share it
+too: the first to ask builds it under a lock, the others wait and read what it built.
 """
 
+import fcntl
 import functools
 import multiprocessing
+import os
+import pickle
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
@@ -87,6 +91,21 @@ def _exports(root):
     return folders, exported
 
 
+@functools.cache
+def _shared_exports(root):
+    root = Path(root)
+    built = root / "built.pickle"
+    with open(root.with_suffix(".lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not built.exists():
+            built.write_bytes(pickle.dumps(_exports(str(root))))
+    return pickle.loads(built.read_bytes())
+
+
 def exports(tmp_path_factory):
     """The built datasets and the export of every case, made on first use."""
-    return _exports(str(tmp_path_factory.getbasetemp() / "exports"))
+    base = tmp_path_factory.getbasetemp()
+    if "PYTEST_XDIST_WORKER" in os.environ:
+        # The workers' temporary folders share their parent, the session's.
+        return _shared_exports(str(base.parent / "exports"))
+    return _exports(str(base / "exports"))

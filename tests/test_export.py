@@ -162,6 +162,7 @@ class _ShiftedChoice(torch.nn.Module):
         return self.module(condition, (u + 0.01) % 1.0, v)
 
 
+@pytest.mark.slow
 def test_a_sampler_that_picks_other_bins_fails_the_export(exported, tmp_path, monkeypatch):
     # A choice uniform 0.01 off moves many draws to other bins: no tie excuses that.
     original = exporting.export_graph
@@ -194,7 +195,8 @@ def test_ties_are_resolved_draw_by_draw_and_nothing_else():
     assert ties == 1
 
 
-def test_reexport_replaces_and_bad_input_is_refused(exported, tmp_path, capsys):
+@pytest.mark.slow
+def test_reexport_replaces_the_folder(exported, tmp_path, capsys):
     run_folder = exported["fixed-gaussian"].manifest["run"]["folder"]
     out = tmp_path / "fixed"
     shutil.copytree(exported["fixed-gaussian"].folder, out)
@@ -202,6 +204,10 @@ def test_reexport_replaces_and_bad_input_is_refused(exported, tmp_path, capsys):
     assert run(["export", run_folder, "--onnx", "--out", str(out)]) == 0
     assert "grid_log_prob" in capsys.readouterr().out
     assert not (out / "stale.txt").exists() and (out / "manifest.json").exists()
+
+
+def test_bad_input_is_refused(exported, tmp_path, capsys):
+    run_folder = exported["fixed-gaussian"].manifest["run"]["folder"]
     with pytest.raises(InputError, match="not a trained run folder"):
         export_run(tmp_path, tmp_path / "x")
     foreign = tmp_path / "foreign"

@@ -94,6 +94,7 @@ def _same_build(built, reference):
     assert not mismatch and not errors
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     ("how", "code"),
     [
@@ -126,6 +127,7 @@ def test_a_stopped_build_leaves_whole_shards_and_no_process_and_resumes(
     _same_build(folder, expected)
 
 
+@pytest.mark.slow
 def test_no_worker_outlives_a_killed_build(reference, tmp_path):
     tmp, _ = reference
     folder = tmp_path / "stop" / "1.0.0"
@@ -136,6 +138,7 @@ def test_no_worker_outlives_a_killed_build(reference, tmp_path):
     _wait_for(lambda: not _group_alive(build.pid), seconds=10)
 
 
+@pytest.mark.slow
 def test_a_stopped_reproduce_stops_its_cells(tmp_path):
     command = _zoo("reproduce", "table1", "--quick", "--root", tmp_path, "--workers", 2,
                    "--column", "param-k1", "--family", "gaussian", "--family", "flow")  # fmt: skip
@@ -170,6 +173,7 @@ def _epochs(run):
     return len(log.read_text().splitlines()) if log.exists() else 0
 
 
+@pytest.mark.slow
 def test_a_training_stopped_by_sigterm_resumes_to_the_same_weights(scalar, tmp_path):
     data, whole = scalar
     run = tmp_path / "run"
@@ -186,6 +190,7 @@ def test_a_training_stopped_by_sigterm_resumes_to_the_same_weights(scalar, tmp_p
         assert (run / name).read_bytes() == (whole / name).read_bytes()
 
 
+@pytest.mark.slow
 def test_two_trainings_on_one_folder_run_one(scalar, tmp_path):
     data, _ = scalar
     run = tmp_path / "run"

@@ -216,6 +216,7 @@ def test_calibration_of_a_sharp_density_does_not_depend_on_its_peak_width():
         calibration(lambda x, n, rng: x, condition, residual, _bounds(1))
 
 
+@pytest.mark.slow
 def test_marginal_hellinger_of_the_truth_is_small_and_shrinks_with_rows():
     sim, draw = _simulator(1, 4000)
     args = (_sampler(sim), draw.condition, draw.residual, _bounds(1), 32)

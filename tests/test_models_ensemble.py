@@ -1,5 +1,6 @@
 """Ensembles: the mixture of members, its samples and params, export, runtime, bad input."""
 
+import functools
 import json
 import shutil
 
@@ -33,17 +34,22 @@ def _run(built, case):
 
 @pytest.fixture(scope="module")
 def ensembles(built, tmp_path_factory):
-    r"""A Gaussian ensemble (gmm + gaussian, fitted weights) and one of any families (gmm,
-    flow, discretized), as runs and exports."""
+    r"""Makes, on first use, a Gaussian ensemble (gmm + gaussian, fitted weights) or one of any
+    families (gmm, flow, discretized; its export is the slow one), as a run and an export."""
     root = tmp_path_factory.mktemp("ensembles")
     members = {"gaussian": ("gmm", "gaussian"), "any": ("gmm", "flow", "discretized")}
-    out = {}
-    for name, cases in members.items():
-        runs = [_run(built, case) for case in cases]
+
+    @functools.cache
+    def make(name):
+        runs = [_run(built, case) for case in members[name]]
         weights = "fitted" if name == "gaussian" else "equal"
         result = make_ensemble(runs, root / "runs" / name, weights=weights)
-        out[name] = (result, export_run(result.folder, root / "export" / name))
-    return out
+        return result, export_run(result.folder, root / "export" / name)
+
+    return make
+
+
+NAMES = ["gaussian", pytest.param("any", marks=pytest.mark.slow)]
 
 
 def _test_rows(built, rows=40):
@@ -51,9 +57,9 @@ def _test_rows(built, rows=40):
     return torch.from_numpy(test["condition"][:rows]), torch.from_numpy(test["residual"][:rows])
 
 
-@pytest.mark.parametrize("name", ["gaussian", "any"])
+@pytest.mark.parametrize("name", NAMES)
 def test_the_density_is_the_weighted_mixture_of_the_members(built, ensembles, name):
-    result, _ = ensembles[name]
+    result, _ = ensembles(name)
     ensemble = load_model(result.folder)
     members = [load_model(member["run"]) for member in json.loads(
         (result.folder / "config.json").read_text())["training"]["members"]]  # fmt: skip
@@ -69,7 +75,7 @@ def test_the_density_is_the_weighted_mixture_of_the_members(built, ensembles, na
 
 
 def test_samples_follow_the_density(built, ensembles):
-    ensemble = load_model(ensembles["gaussian"][0].folder)
+    ensemble = load_model(ensembles("gaussian")[0].folder)
     x, _ = _test_rows(built, rows=2)
     generator = torch.Generator().manual_seed(0)
     samples = ensemble.sample(x, 4000, generator).numpy()
@@ -79,7 +85,7 @@ def test_samples_follow_the_density(built, ensembles):
 
 
 def test_params_are_the_members_mixtures_side_by_side(built, ensembles):
-    ensemble = load_model(ensembles["gaussian"][0].folder)
+    ensemble = load_model(ensembles("gaussian")[0].folder)
     assert isinstance(ensemble, GaussianEnsemble)
     x, eps = _test_rows(built, rows=6)
     with torch.no_grad():
@@ -113,24 +119,26 @@ def test_fitted_weights_maximise_the_likelihood():
         assert likelihood(moved / moved.sum()) <= best + 1e-9
 
 
-def test_the_export_runs_in_the_runtime_with_the_epistemic_score(built, ensembles):
+@pytest.mark.parametrize("name", NAMES)
+def test_the_export_runs_in_the_runtime_with_the_epistemic_score(built, ensembles, name):
     x, eps = (t.numpy() for t in _test_rows(built))
-    for name, (result, exported) in ensembles.items():
-        model = DensityModel.load(exported.folder)
-        ensemble = load_model(result.folder)
-        assert {"member_log_prob", "epistemic", "sample"} <= set(model.graphs)
-        assert ("params" in model.graphs) == (name == "gaussian")
-        with torch.no_grad():
-            want = ensemble.log_prob(torch.from_numpy(x), torch.from_numpy(eps)).numpy()
-        np.testing.assert_allclose(model.log_prob(x, eps), want, rtol=1e-4, atol=1e-4)
-        score = model.epistemic(x, 32, seed=0)
-        assert score.shape == (len(x),) and (score >= -1e-6).all()
-        assert (score <= -np.sum(np.multiply(result.weights, np.log(result.weights))) + 1e-5).all()
-        assert (model.disagreement(x, eps) >= 0).all()
+    result, exported = ensembles(name)
+    model = DensityModel.load(exported.folder)
+    ensemble = load_model(result.folder)
+    assert {"member_log_prob", "epistemic", "sample"} <= set(model.graphs)
+    assert ("params" in model.graphs) == (name == "gaussian")
+    with torch.no_grad():
+        want = ensemble.log_prob(torch.from_numpy(x), torch.from_numpy(eps)).numpy()
+    np.testing.assert_allclose(model.log_prob(x, eps), want, rtol=1e-4, atol=1e-4)
+    score = model.epistemic(x, 32, seed=0)
+    assert score.shape == (len(x),) and (score >= -1e-6).all()
+    assert (score <= -np.sum(np.multiply(result.weights, np.log(result.weights))) + 1e-5).all()
+    assert (model.disagreement(x, eps) >= 0).all()
 
 
+@pytest.mark.slow
 def test_eval_scores_the_epistemic_uncertainty_of_every_row(built, ensembles):
-    result, exported = ensembles["any"]
+    result, exported = ensembles("any")
     metrics = evaluate_run(result.folder, plots=False, epistemic_samples=64)
     scores = np.load(result.folder / EPISTEMIC)
     test = Dataset.open(built[0][CASES["gmm"][0]]).split("test").load()

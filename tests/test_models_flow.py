@@ -61,7 +61,7 @@ def tan_grid(K, points, c=3.0):
 
 
 # Every K with each coupling that applies to it.
-FLOWS = [(1, "affine"), (2, "affine"), (2, "spline")]
+FLOWS = [(1, "affine"), (2, "affine"), pytest.param(2, "spline", marks=pytest.mark.slow)]
 # Composed random splines make sharp densities that a grid resolves only finely; fewer and
 # smoother ones stay far from the normal and are integrated to 1e-5 on 600 points an axis.
 SMOOTH = {"affine": {}, "spline": {"scale": 0.2, "transforms": 3}}

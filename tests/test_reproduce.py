@@ -44,6 +44,7 @@ def test_every_cell_has_a_family_and_every_paper_row_a_value():
     assert [(cell.column, cell.name) for cell in ensembles] == [("scalar-k2", "gmm-ensemble")]
 
 
+@pytest.mark.slow
 def test_quick_writes_the_table_beside_the_paper_cards_and_exports(quick):
     root, result = quick
     table = json.loads(result.json.read_text())
@@ -77,6 +78,7 @@ def test_quick_writes_the_table_beside_the_paper_cards_and_exports(quick):
     assert figure.read_bytes().startswith(b"\x89PNG") and figure.name in markdown
 
 
+@pytest.mark.slow
 def test_a_rerun_keeps_finished_cells_and_an_unscored_run_is_not_retrained(quick):
     root, _ = quick
     folder = root / "param-k1" / "gmm"
@@ -94,6 +96,7 @@ def test_a_rerun_keeps_finished_cells_and_an_unscored_run_is_not_retrained(quick
     assert len(again.table["columns"]["param-k1"]["rows"]) == 2
 
 
+@pytest.mark.slow
 def test_a_folder_of_another_run_is_refused(quick):
     root, _ = quick
     config = root / "param-k1" / "gmm" / "config.json"
@@ -110,6 +113,7 @@ def test_a_folder_of_another_run_is_refused(quick):
         (config.parent / "record.bak").rename(config.parent / RECORD)
 
 
+@pytest.mark.slow
 def test_a_streamed_run_is_the_same_run_and_resumes(quick):
     # A split too large for memory streams, and its run records the one stream it resolved.
     root, _ = quick
@@ -171,6 +175,7 @@ def test_the_tables_ensembles_are_five_seeds_of_their_gmm_rows():
         assert (ensemble.training, ensemble.hyperparameters) == (gmm.training, gmm.hyperparameters)
 
 
+@pytest.mark.slow
 def test_an_ensemble_cell_trains_its_seeds_then_combines_them(tmp_path, monkeypatch):
     # Two seeds of param-k1's gmm: the path of the tables' five-seed cells, at less cost.
     table = TABLES["table1"]

@@ -430,6 +430,7 @@ def test_conditions_outside_the_training_data_are_flagged(built):
     assert (image.out_of_range(surfaces * 255) > MARGIN).mean() >= 0.9
 
 
+@pytest.mark.slow
 def test_an_export_without_its_dataset_records_no_range(built, tmp_path, capsys):
     from zoo.cli import run
 

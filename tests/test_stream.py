@@ -8,11 +8,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from zoo import train as training
 from zoo.cli import run as run_command
 from zoo.data import Dataset, build_dataset, load_recipe
 from zoo.data import stream as streaming
 from zoo.data.stream import ShuffleBuffer, rebatch, stream_shards
+from zoo.training import train as training
 from zoo.training.input import Moments, StreamedRows, split_files
 from zoo.training.train import TrainConfig, train
 
@@ -242,6 +242,7 @@ def test_a_fixed_family_fits_the_same_residuals_streamed(sharded, tmp_path):
     assert streamed.best_val_nll == pytest.approx(memory.best_val_nll, abs=1e-5)
 
 
+@pytest.mark.slow
 def test_eval_reads_the_split_shard_by_shard_as_if_whole(sharded, tmp_path):
     from zoo.metrics import evaluate
     from zoo.training.checkpoint import load_model

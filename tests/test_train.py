@@ -12,10 +12,10 @@ import pytest
 import torch
 from safetensors.torch import save_file
 
-from zoo import train as training
 from zoo.data import build_dataset, load_recipe
 from zoo.errors import InputError
 from zoo.models import FAMILIES
+from zoo.training import train as training
 from zoo.training.checkpoint import load_model
 from zoo.training.train import TrainConfig, TrainingDiverged, learning_rate, train
 
@@ -35,7 +35,16 @@ def baseline(quickstart, tmp_path_factory):
     return train(quickstart, "fixed-gaussian", out=folder, progress=False)
 
 
-@pytest.mark.parametrize("family", [f for f in FAMILIES if f != "fixed-gaussian"])
+# The discretized decoder takes the longest to beat the baseline (15 s); export_cases trains
+# it in the fast tier too.
+BEATERS = [
+    pytest.param(f, marks=pytest.mark.slow) if f == "discretized" else f
+    for f in FAMILIES
+    if f != "fixed-gaussian"
+]
+
+
+@pytest.mark.parametrize("family", BEATERS)
 def test_every_family_beats_the_fixed_gaussian(quickstart, baseline, tmp_path, family):
     result = train(quickstart, family, out=tmp_path / family, config=FAST, progress=False)
     assert result.best_val_nll < baseline.best_val_nll - 0.05, (family, result, baseline)
@@ -165,6 +174,7 @@ def test_early_stopping_counts_in_the_second_half_only(quickstart, tmp_path, mon
     assert result.stopped_early and result.epochs == 7
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "streamed", [[], ["--memory-budget", "0", "--streams", "2"]], ids=["memory", "streamed"]
 )

@@ -52,12 +52,15 @@ class LearnedMeasurementModel(MeasurementModel):
     a draw of the measurement.
 
     Arguments:
-        ndim_state: The state's dimension :math:`D`.
-        mapping: The state components :meth:`predict` takes, e.g. the position's.
-        density: A :class:`zoo.runtime.DensityModel`, its export folder or a registry name.
-        conditions: The measurements' conditions :math:`(L, *C)`, one per measured location.
-        predict: The measurement function :data:`Predict`, vectorised over states.
-        seed: Seed of :meth:`rvs`'s generator.
+        ndim_state (int): The state's dimension :math:`D`.
+        mapping (Sequence[int]): The state components :meth:`predict` takes, e.g. the
+            position's.
+        density (DensityModel | str | Path): A :class:`zoo.runtime.DensityModel`, its export
+            folder or a registry name.
+        conditions (np.ndarray): The measurements' conditions :math:`(L, *C)`, one per
+            measured location.
+        predict (Predict): The measurement function :data:`Predict`, vectorised over states.
+        seed (int | None): Seed of :meth:`rvs`'s generator.
 
     Raises:
         InputError: The export cannot be loaded, lacks the ``encode`` graphs, or takes
