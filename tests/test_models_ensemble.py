@@ -35,7 +35,7 @@ def _run(built, case):
 @pytest.fixture(scope="module")
 def ensembles(built, tmp_path_factory):
     r"""Makes, on first use, a Gaussian ensemble (gmm + gaussian, fitted weights) or one of any
-    families (gmm, flow, discretized; its export is the slow one), as a run and an export."""
+    families (gmm, flow, discretized), as a run; its export is made apart, being the slow part."""
     root = tmp_path_factory.mktemp("ensembles")
     members = {"gaussian": ("gmm", "gaussian"), "any": ("gmm", "flow", "discretized")}
 
@@ -43,8 +43,19 @@ def ensembles(built, tmp_path_factory):
     def make(name):
         runs = [_run(built, case) for case in members[name]]
         weights = "fitted" if name == "gaussian" else "equal"
-        result = make_ensemble(runs, root / "runs" / name, weights=weights)
-        return result, export_run(result.folder, root / "export" / name)
+        return make_ensemble(runs, root / "runs" / name, weights=weights)
+
+    return make
+
+
+@pytest.fixture(scope="module")
+def exported_ensembles(ensembles, tmp_path_factory):
+    """The export of an ensemble of :func:`ensembles`, made on first use."""
+    root = tmp_path_factory.mktemp("exported-ensembles")
+
+    @functools.cache
+    def make(name):
+        return export_run(ensembles(name).folder, root / name)
 
     return make
 
@@ -59,7 +70,7 @@ def _test_rows(built, rows=40):
 
 @pytest.mark.parametrize("name", NAMES)
 def test_the_density_is_the_weighted_mixture_of_the_members(built, ensembles, name):
-    result, _ = ensembles(name)
+    result = ensembles(name)
     ensemble = load_model(result.folder)
     members = [load_model(member["run"]) for member in json.loads(
         (result.folder / "config.json").read_text())["training"]["members"]]  # fmt: skip
@@ -75,7 +86,7 @@ def test_the_density_is_the_weighted_mixture_of_the_members(built, ensembles, na
 
 
 def test_samples_follow_the_density(built, ensembles):
-    ensemble = load_model(ensembles("gaussian")[0].folder)
+    ensemble = load_model(ensembles("gaussian").folder)
     x, _ = _test_rows(built, rows=2)
     generator = torch.Generator().manual_seed(0)
     samples = ensemble.sample(x, 4000, generator).numpy()
@@ -85,7 +96,7 @@ def test_samples_follow_the_density(built, ensembles):
 
 
 def test_params_are_the_members_mixtures_side_by_side(built, ensembles):
-    ensemble = load_model(ensembles("gaussian")[0].folder)
+    ensemble = load_model(ensembles("gaussian").folder)
     assert isinstance(ensemble, GaussianEnsemble)
     x, eps = _test_rows(built, rows=6)
     with torch.no_grad():
@@ -119,10 +130,13 @@ def test_fitted_weights_maximise_the_likelihood():
         assert likelihood(moved / moved.sum()) <= best + 1e-9
 
 
-@pytest.mark.parametrize("name", NAMES)
-def test_the_export_runs_in_the_runtime_with_the_epistemic_score(built, ensembles, name):
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["gaussian", "any"])
+def test_the_export_runs_in_the_runtime_with_the_epistemic_score(
+    built, ensembles, exported_ensembles, name
+):
     x, eps = (t.numpy() for t in _test_rows(built))
-    result, exported = ensembles(name)
+    result, exported = ensembles(name), exported_ensembles(name)
     model = DensityModel.load(exported.folder)
     ensemble = load_model(result.folder)
     assert {"member_log_prob", "epistemic", "sample"} <= set(model.graphs)
@@ -137,8 +151,8 @@ def test_the_export_runs_in_the_runtime_with_the_epistemic_score(built, ensemble
 
 
 @pytest.mark.slow
-def test_eval_scores_the_epistemic_uncertainty_of_every_row(built, ensembles):
-    result, exported = ensembles("any")
+def test_eval_scores_the_epistemic_uncertainty_of_every_row(built, ensembles, exported_ensembles):
+    result, exported = ensembles("any"), exported_ensembles("any")
     metrics = evaluate_run(result.folder, plots=False, epistemic_samples=64)
     scores = np.load(result.folder / EPISTEMIC)
     test = Dataset.open(built[0][CASES["gmm"][0]]).split("test").load()
