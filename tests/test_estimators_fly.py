@@ -111,6 +111,29 @@ def test_the_gtsam_estimator_fixes_every_frame_beside_the_grid_fix(
         fly_model(flight, flow, FilterSettings(particles=100), FixSearch(), estimators=["gtsam"])
 
 
+def test_the_gaussian_filters_fly_their_own_loops_beside_the_particle_filter(
+    models, tmp_path, capsys
+):
+    assert _fly(models, tmp_path / "out", "--estimator", "gsf", "--estimator", "ekf") == 0
+    assert "gmm.fly-surfaces · gsf" in capsys.readouterr().out
+    results = json.loads((tmp_path / "out" / "flight.json").read_text())
+    names = {f"{model} · {kind}" for model in ("gmm", "fixed-gaussian") for kind in ("gsf", "ekf")}
+    assert {f"{name.split(' ')[0]}.fly-surfaces{name[name.index(' ') :]}" for name in names} <= (
+        set(results["models"])
+    )
+    fixed = results["models"]["fixed-gaussian.fly-surfaces · ekf"]
+    assert fixed["filter"]["cep50"] < results["dead_reckoning"]["cep50"] / 10
+    for name, model in results["models"].items():
+        assert model["filter"]["lost_episodes"] == 0, name
+        assert model["time_ms"]["update"]["median"] > 0
+    # Both Gaussian filters start at the flight's start itself, the particles about it: their
+    # first windows are placed alike.
+    first = {
+        name: model["series"]["window_offset"][0] for name, model in results["models"].items()
+    }
+    assert len({first[name] for name in first if " · " in name}) == 1
+
+
 def test_without_the_gtsam_extra_fly_names_what_to_install(models, tmp_path, monkeypatch, capsys):
     import zoo.estimators
 
@@ -174,8 +197,14 @@ def test_bad_input_gets_one_line_exit_2_and_keeps_earlier_results(
 
     assert _fly({**models, "again": models["gmm"]}, out) == 2
     assert "give each once" in _one_line_error(capsys)
-    assert _fly(models, out, "--estimator", "ekf") == 2
-    assert "no estimator ekf; estimators: gtsam" in _one_line_error(capsys)
+    assert _fly(models, out, "--estimator", "ukf") == 2
+    assert "no estimator ukf; estimators: gsf, ekf, gtsam" in _one_line_error(capsys)
+    assert _fly(models, out, "--estimator", "gsf", "--components", "0") == 2
+    assert "needs a component cap of at least 1, got 0" in _one_line_error(capsys)
+    assert _fly({**models, "flow": exported["flow"].folder}, out, "--estimator", "gsf") == 2
+    assert "(flow) has no params graph: the Gaussian-sum filter and the EKF take" in (
+        _one_line_error(capsys)
+    )
     assert run(["fly", str(TINY), "--out", str(out)]) == 2  # no --model: the parser's usage
     assert (out / "flight.json").read_text() == "earlier results"
     assert sorted(p.name for p in out.iterdir()) == ["flight.json"]

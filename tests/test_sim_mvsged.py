@@ -282,3 +282,31 @@ def test_invalid_eps():
 
     with pytest.raises(ValueError, match=r"eps must have shape \(\.\.\., 2\), got \(3,\)"):
         d.log_prob(np.zeros(3))
+
+
+@pytest.mark.parametrize(
+    "scale, skew, p, angle",
+    [
+        ((1.0, 0.4), (0.0, 0.0), 2.0, 0.0),
+        ((0.9, 0.5), (0.5, -0.3), 1.2, 0.6),
+        ((0.5, 1.2), (-0.8, 0.6), 3.5, -1.1),
+    ],
+)
+def test_moments_are_those_of_the_density(scale, skew, p, angle):
+    d = MVSGED(
+        np.array([0.3, -0.2]),
+        np.array(scale),
+        np.array(skew),
+        np.array(p),
+        rotation_from_generator(np.array([angle]), 2),
+    )
+    # The moments of the density on a grid of 0.01, which holds all but 1e-4 of its mass.
+    x = np.arange(-12, 12, 0.01) + 0.005
+    grid = np.stack(np.meshgrid(x, x, indexing="ij"), axis=-1).reshape(-1, 2)
+    mass = np.exp(d.log_prob(grid)) * 0.01**2
+    mean = mass @ grid
+    spread = grid - mean
+    np.testing.assert_allclose(d.mean, mean, atol=2e-3)
+    np.testing.assert_allclose(d.covariance, (spread * mass[:, None]).T @ spread, atol=5e-3)
+    if p == 2.0 and not any(skew):
+        np.testing.assert_allclose(d.covariance, np.diag(np.square(scale) / 2), atol=1e-12)

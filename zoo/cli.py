@@ -301,15 +301,20 @@ def fly_command(
     estimator: Annotated[
         list[str] | None,
         typer.Option(
-            help="Also fix each frame from the same matches with: gtsam (Levenberg–Marquardt "
-            "on GTSAM factors; needs the gtsam extra). Repeat for more."
+            help="Also fly every model with: gsf (Gaussian-sum filter) or ekf (Kalman filter "
+            "robustified by the background), each in its own loop, from the model's params; "
+            "or fix each frame from the same matches with gtsam (Levenberg–Marquardt on GTSAM "
+            "factors; needs the gtsam extra). Repeat for more."
         ),
     ] = None,
+    components: Annotated[
+        int, typer.Option(help="The Gaussian-sum filter's cap on its components.")
+    ] = 8,
 ) -> None:
     r"""Fly every model in the loop of a simulated TRN flight, with dead reckoning beside."""
     from zoo.estimators import FilterSettings, flight_table, fly
 
-    settings = FilterSettings(particles=particles, stages=stages, seed=seed)
+    settings = FilterSettings(particles=particles, stages=stages, seed=seed, components=components)
     results = fly(flight, model, out=out, settings=settings, estimators=estimator or ())
     console.print(flight_table(results))
     console.print(f"wrote {results['out']}/flight.json, tracks.png, errors.png and cdf.png")

@@ -21,12 +21,14 @@ beside the grid fix.
 """
 
 __all__ = [
+    "FILTERS",
     "FRAME_FIXES",
     "FilterSettings",
     "FlightRun",
     "flight_table",
     "fly",
     "fly_model",
+    "split_estimators",
     "summarise",
 ]
 
@@ -44,9 +46,12 @@ from zoo.core.claim import claim
 from zoo.core.files import write_json
 from zoo.core.machine import describe_machine
 from zoo.errors import InputError
+from zoo.estimators.ekf import RobustKalmanFilter
 from zoo.estimators.fix import FixSearch, frame_fix
 from zoo.estimators.flight import Flight, Observation
 from zoo.estimators.flight_recipe import FlightRecipe, load_flight_recipe
+from zoo.estimators.gaussian_sum import GaussianSumFilter
+from zoo.estimators.landmark_mixtures import check_params, landmark_mixtures
 from zoo.estimators.likelihood import FrameLikelihood, LandmarkLikelihood
 from zoo.estimators.navigation import (
     consistency,
@@ -76,7 +81,8 @@ r"""The filter error within which a filter has re-acquired after a textureless s
 
 @dataclass(frozen=True)
 class FilterSettings:
-    r"""The particle filter every model flies with.
+    r"""The filters every model flies with: the particle filter, and the Gaussian-sum
+    filter's cap.
 
     Arguments:
         particles: The number of particles :math:`N`.
@@ -100,6 +106,8 @@ class FilterSettings:
             water, is no evidence that the filter is lost.
         seed: Seed of the filter's own randomness (initial particles, process noise,
             resampling).
+        components: The Gaussian-sum filter's cap :math:`M` on its components after each
+            landmark (:data:`FILTERS`).
     """
 
     particles: int = 1000
@@ -111,6 +119,7 @@ class FilterSettings:
     lost_probability: float = 1e-3
     reacquire_support: int = 3
     seed: int = 0
+    components: int = 8
 
     def __post_init__(self) -> None:
         if self.particles < 10:
@@ -122,6 +131,11 @@ class FilterSettings:
         if not 0 <= self.lost_probability < 1:
             raise InputError(
                 f"the lost-track probability must be in [0, 1), got {self.lost_probability}"
+            )
+        if self.components < 1:
+            raise InputError(
+                f"the Gaussian-sum filter needs a component cap of at least 1, got "
+                f"{self.components}"
             )
         if self.reacquire_support < 1:
             raise InputError(
@@ -185,12 +199,10 @@ def frame_fixers(model: DensityModel, names: Sequence[str]) -> dict[str, FrameFi
         InputError: A name is not one of them, its extra is not installed, or the model
             does not suit it.
     """
-    unknown = sorted(set(names) - set(FRAME_FIXES))
-    if unknown:
-        raise InputError(
-            f"no estimator {', '.join(unknown)}; estimators: {', '.join(FRAME_FIXES)}"
-        )
-    return {name: FRAME_FIXES[name](model) for name in dict.fromkeys(names)}
+    fixes, filters = split_estimators(names)
+    if filters:
+        raise InputError(f"{', '.join(filters)} is a filter, not a per-frame fix")
+    return {name: FRAME_FIXES[name](model) for name in fixes}
 
 
 class _Timed:
@@ -237,6 +249,142 @@ def _process_covariance(flight: Flight) -> np.ndarray:
     return np.eye(2) * variance
 
 
+FILTERS = ("gsf", "ekf")
+r"""The filters a model can fly with beside the particle filter, each in a loop of its own:
+``gsf``, the Gaussian-sum filter (:class:`~zoo.estimators.gaussian_sum.GaussianSumFilter`),
+and ``ekf``, the Kalman filter robustified by the background's weight
+(:class:`~zoo.estimators.ekf.RobustKalmanFilter`); both take a model's ``params``."""
+
+
+def split_estimators(names: Sequence[str]) -> tuple[list[str], list[str]]:
+    r"""The names of ``zoo fly --estimator`` as other per-frame fixes (:data:`FRAME_FIXES`)
+    and filters (:data:`FILTERS`), each once.
+
+    Raises:
+        InputError: A name that is neither.
+    """
+    unknown = sorted(set(names) - set(FRAME_FIXES) - set(FILTERS))
+    if unknown:
+        known = ", ".join([*FILTERS, *FRAME_FIXES])
+        raise InputError(f"no estimator {', '.join(unknown)}; estimators: {known}")
+    names = list(dict.fromkeys(names))
+    return [n for n in names if n in FRAME_FIXES], [n for n in names if n in FILTERS]
+
+
+@dataclass
+class _Update:
+    resampled: bool
+    lost_mass: float
+    likelihood_seconds: float
+
+
+class _ParticleLoop:
+    r"""The particle filter as the loop drives it: a proposal about the frame's fix with the
+    lost-track hypothesis, then the update by the frame's likelihood."""
+
+    def __init__(self, flight: Flight, settings: FilterSettings, search: FixSearch) -> None:
+        self.settings = settings
+        self.pf = ParticleFilter.from_gaussian(
+            flight.start,
+            np.eye(2) * flight.start_std**2,
+            settings.particles,
+            np.random.default_rng(settings.seed),
+            resample_threshold=settings.resample_threshold,
+            roughening=settings.roughening,
+            max_stages=settings.stages,
+        )
+        self.proposal = np.eye(2) * settings.proposal_std**2
+        self.lost_density = settings.lost_probability / (2 * search.radius) ** 2
+
+    @property
+    def mean(self) -> np.ndarray:
+        return self.pf.mean
+
+    @property
+    def covariance(self) -> np.ndarray:
+        return self.pf.covariance
+
+    def predict(self, delta: np.ndarray, process: np.ndarray) -> None:
+        self.pf.predict(delta, process)
+
+    def update(
+        self, observation: Observation, frame_likelihood: FrameLikelihood, fix: Any
+    ) -> _Update:
+        settings, pf = self.settings, self.pf
+        lost = np.zeros(pf.n)
+        if settings.proposal_fraction > 0 and np.isfinite(fix.log_likelihood):
+            supported = _support(observation, fix.position) >= settings.reacquire_support
+            lost = pf.propose(
+                fix.position,
+                self.proposal,
+                settings.proposal_fraction,
+                self.lost_density if supported else 0.0,
+            )
+        log_weights = pf.log_weights
+        timed = _Timed(frame_likelihood)
+        resampled = pf.update(timed).resampled
+        return _Update(resampled, _lost_mass(log_weights, timed.first, lost), timed.seconds)
+
+
+class _GaussianLoop:
+    r"""The Gaussian-sum filter or the robust Kalman filter as the loop drives it: the
+    landmarks' mixtures from one ``params`` call, and for the Gaussian sum the lost-track
+    hypothesis, a Gaussian of the search square's spread about the prediction, mixed in when
+    the frame's fix is supported."""
+
+    def __init__(
+        self,
+        kind: str,
+        model: DensityModel,
+        flight: Flight,
+        settings: FilterSettings,
+        search: FixSearch,
+    ) -> None:
+        self.kind, self.model, self.settings = kind, model, settings
+        start = np.eye(2) * flight.start_std**2
+        self.filter = (
+            GaussianSumFilter.from_gaussian(flight.start, start, settings.components)
+            if kind == "gsf"
+            else RobustKalmanFilter(flight.start, start)
+        )
+        # A uniform over the search square, by its moments.
+        self.lost_covariance = np.eye(2) * (2 * search.radius) ** 2 / 12
+
+    @property
+    def mean(self) -> np.ndarray:
+        return self.filter.mean
+
+    @property
+    def covariance(self) -> np.ndarray:
+        return self.filter.covariance
+
+    def predict(self, delta: np.ndarray, process: np.ndarray) -> None:
+        self.filter.predict(delta, process)
+
+    def update(
+        self, observation: Observation, frame_likelihood: FrameLikelihood, fix: Any
+    ) -> _Update:
+        started = time.perf_counter()
+        mixtures = landmark_mixtures(
+            self.model, observation.conditions, observation.landmarks, observation.matches
+        )
+        seconds = time.perf_counter() - started
+        settings = self.settings
+        if self.kind == "ekf":
+            self.filter.update(mixtures)
+            return _Update(False, 0.0, seconds)
+        if (
+            settings.lost_probability > 0
+            and np.isfinite(fix.log_likelihood)
+            and _support(observation, fix.position) >= settings.reacquire_support
+        ):
+            self.filter.add(settings.lost_probability, self.filter.mean, self.lost_covariance)
+        self.filter.update(mixtures)
+        lost_mass = self.filter.lost_mass
+        self.filter.lost[:] = 0.0
+        return _Update(False, lost_mass, seconds)
+
+
 def fly_model(
     flight: Flight,
     model: DensityModel,
@@ -244,38 +392,33 @@ def fly_model(
     search: FixSearch,
     advance: Callable[[], None] | None = None,
     estimators: Sequence[str] = (),
+    filter: str = "particle",
 ) -> FlightRun:
     r"""Flies one model's closed loop over a flight.
 
     Arguments:
         flight: The flight.
         model: The exported density of the landmark matches.
-        settings: The particle filter's settings.
+        settings: The filters' settings.
         search: The per-frame fix's search.
         advance: Called after each frame (a progress bar).
         estimators: Other per-frame fixes (:data:`FRAME_FIXES`) to fix each frame with, from
             the same matches; they do not steer the flight.
+        filter: The filter that steers the loop: ``particle``, or one of :data:`FILTERS`.
 
     Raises:
-        InputError: An estimator that does not exist or does not suit the model.
+        InputError: An estimator that does not exist or does not suit the model, or a
+            filter of :data:`FILTERS` for a model without a ``params`` graph.
     """
     likelihood = LandmarkLikelihood(model)
     fixers = frame_fixers(model, estimators)
     likelihood.check_surfaces()
-    rng = np.random.default_rng(settings.seed)
-    start_covariance = np.eye(2) * flight.start_std**2
-    pf = ParticleFilter.from_gaussian(
-        flight.start,
-        start_covariance,
-        settings.particles,
-        rng,
-        resample_threshold=settings.resample_threshold,
-        roughening=settings.roughening,
-        max_stages=settings.stages,
-    )
+    if filter == "particle":
+        loop: _ParticleLoop | _GaussianLoop = _ParticleLoop(flight, settings, search)
+    else:
+        check_params(model)
+        loop = _GaussianLoop(filter, model, flight, settings, search)
     process = _process_covariance(flight)
-    proposal = np.eye(2) * settings.proposal_std**2
-    lost_density = settings.lost_probability / (2 * search.radius) ** 2
     frames = len(flight.truth)
     run = FlightRun(
         prediction=np.zeros((frames, 2)),
@@ -296,8 +439,8 @@ def fly_model(
     for frame in range(frames):
         started = time.perf_counter()
         if frame > 0:
-            pf.predict(flight.odometry[frame - 1], process)
-        predicted = pf.mean
+            loop.predict(flight.odometry[frame - 1], process)
+        predicted = loop.mean
         predicting = time.perf_counter() - started
         # Simulating the camera's view is the world's time, not the estimator's.
         observation = flight.observe(frame, predicted, likelihood.condition_size)
@@ -315,30 +458,19 @@ def fly_model(
             encoded = time.perf_counter()
             fix = frame_fix(frame_likelihood, predicted, search)
             fixed = time.perf_counter()
-            lost = np.zeros(pf.n)
-            if settings.proposal_fraction > 0 and np.isfinite(fix.log_likelihood):
-                supported = _support(observation, fix.position) >= settings.reacquire_support
-                lost = pf.propose(
-                    fix.position,
-                    proposal,
-                    settings.proposal_fraction,
-                    lost_density if supported else 0.0,
-                )
-            log_weights = pf.log_weights
-            timed = _Timed(frame_likelihood)
-            run.resampled[frame] = pf.update(timed).resampled
+            update = loop.update(observation, frame_likelihood, fix)
             finished = time.perf_counter()
-            run.lost_mass[frame] = _lost_mass(log_weights, timed.first, lost)
+            run.resampled[frame], run.lost_mass[frame] = update.resampled, update.lost_mass
             run.encode_ms[frame] = (encoded - started) * 1e3
             run.fix_ms[frame] = (fixed - encoded) * 1e3
             run.update_ms[frame] = (predicting + finished - fixed) * 1e3
-            run.likelihood_ms[frame] = timed.seconds * 1e3
-            run.filter_estimate[frame], run.fix[frame] = pf.mean, fix.position
+            run.likelihood_ms[frame] = update.likelihood_seconds * 1e3
+            run.filter_estimate[frame], run.fix[frame] = loop.mean, fix.position
             for name, fixer in fixers.items():
                 started = time.perf_counter()
                 run.other_fixes[name][frame] = fixer(observation)
                 run.other_fix_ms[name][frame] = (time.perf_counter() - started) * 1e3
-        run.filter_covariance[frame] = pf.covariance
+        run.filter_covariance[frame] = loop.covariance
         if advance is not None:
             advance()
     return run
@@ -455,14 +587,17 @@ def _load_models(
     folders: Sequence[str | Path], estimators: Sequence[str]
 ) -> dict[str, DensityModel]:
     r"""The models by name (their model ids), each checked to take re-centred surfaces and to
-    suit the other per-frame fixes."""
+    suit the other per-frame fixes and the filters."""
     if not folders:
         raise InputError("give at least one --model export folder or registry name")
+    fixes, filters = split_estimators(estimators)
     models: dict[str, DensityModel] = {}
     for folder in folders:
         model = DensityModel.load(folder)
+        if filters:
+            check_params(model)
         LandmarkLikelihood(model).check_surfaces()
-        frame_fixers(model, estimators)
+        frame_fixers(model, fixes)
         if model.model_id in models:
             raise InputError(f"two --model folders hold {model.model_id}; give each once")
         models[model.model_id] = model
@@ -517,7 +652,9 @@ def fly(
         settings: The particle filter's settings.
         search: The per-frame fix's search; its radius defaults to the matcher's search range.
         progress: Whether to show a progress bar.
-        estimators: Other per-frame fixes (:data:`FRAME_FIXES`) to fix each frame with.
+        estimators: Other per-frame fixes (:data:`FRAME_FIXES`) to fix each frame with, and
+            filters (:data:`FILTERS`) to fly every model with beside the particle filter, each
+            in its own loop, as the run ``<model id> · <filter>``.
 
     Returns:
         The results, as written to ``flight.json``.
@@ -526,7 +663,8 @@ def fly(
         InputError: A bad recipe, a map image that cannot be used, an export folder that
             cannot be loaded or fails its checksum, a model whose ``K`` or condition shape
             is not that of re-centred surfaces, or an estimator that does not exist, is not
-            installed or does not suit a model.
+            installed or does not suit a model (a filter of :data:`FILTERS` for a model
+            without a ``params`` graph).
     """
     settings = FilterSettings() if settings is None else settings
     flight_recipe = load_flight_recipe(Path(recipe))
@@ -554,14 +692,23 @@ def _fly(
     from zoo.estimators.flight_plots import plot_flight
 
     flight = Flight.from_recipe(flight_recipe)
+    fixes, filters = split_estimators(estimators)
     runs = {}
     columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn())
     with Progress(*columns, disable=not progress, transient=True) as bar:
         for name, model in loaded.items():
-            task = bar.add_task(f"{flight_recipe.name}: {name}", total=len(flight.truth))
-            runs[name] = fly_model(
-                flight, model, settings, search, lambda task=task: bar.advance(task), estimators
-            )
+            for kind in ("particle", *filters):
+                key = name if kind == "particle" else f"{name} · {kind}"
+                task = bar.add_task(f"{flight_recipe.name}: {key}", total=len(flight.truth))
+                runs[key] = fly_model(
+                    flight,
+                    model,
+                    settings,
+                    search,
+                    lambda task=task: bar.advance(task),
+                    fixes if kind == "particle" else (),
+                    kind,
+                )
     results = {**summarise(flight, runs, settings, search), "out": str(out)}
     plot_flight(flight, results, out)
     write_json(out / "flight.json", results)

@@ -118,6 +118,53 @@ class MVSGED:
 
         return self.kurtosis.shape
 
+    @property
+    def mean(self) -> np.ndarray:
+        r"""The mean :math:`\mu + R \, \mathbb{E}[y]` :math:`(*, K)`."""
+
+        return self.loc + np.einsum("...jk,...k->...j", self.rotation, self._mean_y())
+
+    @property
+    def covariance(self) -> np.ndarray:
+        r"""The covariance :math:`R \operatorname{Cov}[y] R^\top` :math:`(*, K, K)`.
+
+        From the representation of :meth:`sample`, :math:`y_k = s_k (1 + \lambda_k S_k) S_k
+        r |d_k|` with independent signs :math:`S_k`, the radius :math:`r` and a uniform
+        direction :math:`d`: :math:`\mathbb{E}[y_k^2] = s_k^2 (1 + 3 \lambda_k^2)
+        \mathbb{E}[r^2] / K` and, for :math:`j \ne k`, :math:`\mathbb{E}[y_j y_k] = 4
+        \lambda_j \lambda_k s_j s_k \mathbb{E}[r^2] \, \mathbb{E}|d_j d_k|` with
+        :math:`\mathbb{E}|d_j d_k| = 2 / (\pi K)`. The Gaussian (:math:`p = 2`,
+        :math:`\lambda = 0`) gives :math:`R \operatorname{diag}(s^2 / 2) R^\top`.
+        """
+
+        K = self.K
+        _, r2 = self._radius_moments()
+        signed = 2 * self.skew * self.scale
+        off = signed[..., :, None] * signed[..., None, :] * (2 / (math.pi * K))
+        diagonal = self.scale**2 * (1 + 3 * self.skew**2) / K
+        second = (off * (1 - np.eye(K)) + diagonal[..., None] * np.eye(K)) * r2[..., None, None]
+        mean_y = self._mean_y()
+        cov_y = second - mean_y[..., :, None] * mean_y[..., None, :]
+        return self.rotation @ cov_y @ np.swapaxes(self.rotation, -1, -2)
+
+    def _mean_y(self) -> np.ndarray:
+        r""":math:`\mathbb{E}[y_k] = 2 \lambda_k s_k \mathbb{E}[r] \, \mathbb{E}|d_k|`, with
+        :math:`\mathbb{E}|d_k| = \mathbb{E}|z_k| / \mathbb{E}\|z\|` for a standard normal
+        :math:`z`."""
+
+        r1, _ = self._radius_moments()
+        K = self.K
+        d1 = math.exp(gammaln(K / 2) - gammaln((K + 1) / 2)) / math.sqrt(math.pi)
+        return 2 * self.skew * self.scale * (r1 * d1)[..., None]
+
+    def _radius_moments(self) -> tuple[np.ndarray, np.ndarray]:
+        r""":math:`\mathbb{E}[r]` and :math:`\mathbb{E}[r^2]` of the radius
+        :math:`r = G^{1 / p}`, :math:`G \sim \Gamma(K / p, 1)`."""
+
+        p, K = self.kurtosis, self.K
+        base = gammaln(K / p)
+        return np.exp(gammaln((K + 1) / p) - base), np.exp(gammaln((K + 2) / p) - base)
+
     def log_prob(self, eps: np.ndarray) -> np.ndarray:
         r"""Returns the log-density :math:`\log f(\epsilon)`.
 
