@@ -177,10 +177,10 @@ def test_the_tables_ensembles_are_five_seeds_of_their_gmm_rows():
 
 @pytest.mark.slow
 def test_an_ensemble_cell_trains_its_seeds_then_combines_them(tmp_path, monkeypatch):
-    # Two seeds of param-k1's gmm: the path of the tables' five-seed cells, at less cost.
+    # Param-k1's gmm in five seeds, of which --quick trains two: the tables' path, at less cost.
     table = TABLES["table1"]
     (gmm,) = select_cells(table, ["param-k1"], ["gmm"])
-    cells = (*table.cells, ensemble_of(gmm, seeds=2))
+    cells = (*table.cells, ensemble_of(gmm))
     monkeypatch.setitem(TABLES, "table1", dataclasses.replace(table, cells=cells))
     result = reproduce("table1", root=tmp_path, columns=["param-k1"], rows=["ensemble"],
                        quick=True)  # fmt: skip
@@ -188,6 +188,7 @@ def test_an_ensemble_cell_trains_its_seeds_then_combines_them(tmp_path, monkeypa
     members = [folder / "members" / f"seed{seed}" for seed in range(2)]
     configs = [json.loads((member / "config.json").read_text()) for member in members]
     assert [config["seed"] for config in configs] == [0, 1]
+    assert sorted(path.name for path in (folder / "members").iterdir()) == ["seed0", "seed1"]
     assert {config["hyperparameters"]["components"] for config in configs} == {8}
     ensemble = json.loads((folder / "config.json").read_text())
     assert ensemble["family"] == "ensemble" and ensemble["model_id"] == "gmm-ensemble.param-k1"

@@ -36,6 +36,8 @@ r"""The splits of ``--quick``'s datasets: enough rows to run every step, not to 
 # --quick: two epochs, metrics on few rows and samples, a bench of onnxruntime alone and
 # without the loaded model's memory.
 _QUICK_TRAINING = {"max_epochs": 2, "patience": 2}
+_QUICK_SEEDS = 2
+r"""The members of each ensemble under ``--quick``: two test the ensemble's path as five do."""
 _QUICK_EVALUATION = {"calibration_rows": 100, "samples": 200}
 _BENCH_SECONDS = {False: 0.5, True: 0.01}
 
@@ -156,7 +158,8 @@ def reproduce(
         for cell in table.cells
         if cell.column in built
     ]
-    todo = [task for task in tasks if task.cell in selected]
+    chosen = {(cell.column, cell.name) for cell in selected}
+    todo = [task for task in tasks if (task.cell.column, task.cell.name) in chosen]
     # The longest trainings first, so that the workers finish together.
     todo.sort(key=lambda task: -task.training.get("max_epochs", 0) * task.cell.trainings)
     try:
@@ -263,6 +266,9 @@ def _task(
     cell: Cell, dataset: tuple[Path, str], root: Path, cards: Path, table: Table, quick: bool
 ) -> CellTask:
     training = {**cell.training, **_QUICK_TRAINING} if quick else dict(cell.training)
+    if quick and cell.seeds > _QUICK_SEEDS:
+        note = cell.note.replace(f"{cell.seeds} seeds", f"{_QUICK_SEEDS} seeds", 1)
+        cell = dataclasses.replace(cell, seeds=_QUICK_SEEDS, note=note)
     evaluation = {**table.evaluation, **(_QUICK_EVALUATION if quick else {})}
     return CellTask(
         cell=cell,
