@@ -18,6 +18,9 @@ proposal settings (`FilterSettings`) were chosen on the first 40 frames of seed 
 default seeds leave out. With `--estimator gtsam` each model with Gaussian params also fixes
 every frame by Levenberg-Marquardt on GTSAM factors from the same matches (a row of its own).
 
+With `--estimator gsf` (and `--estimator ekf`) each model with params also flies the loop
+with the Gaussian-sum filter (the robust EKF), a row `<model> · gsf` beside its particle filter.
+
 `--suite stress` flies instead every flight of flights/stress/ (a water crossing, sparse
 landmarks, strong drift, a bad start, repetitive fields and a photograph of the Moon as the
 map, which needs scikit-image) with three seeds of each recipe's own, every model of
@@ -27,8 +30,9 @@ and the filter's re-acquisition events; a learned model is judged against the fi
 background of its own dataset. It writes benchmarks/results/flight_stress.json.
 
     python benchmarks/flight.py [--seeds 7374 7375 7376] [--frames 200] [--models DIR ...]
-        [--dataset trn-synthetic] [--estimator gtsam] [--json FILE]
+        [--dataset trn-synthetic] [--estimator gtsam|gsf|ekf ...] [--json FILE]
     python benchmarks/flight.py --suite stress [--stress-seeds 3] [--models DIR ...]
+        [--estimator gsf|ekf ...]
 """
 
 import os
@@ -53,11 +57,13 @@ from zoo.errors import InputError, MissingExtra  # noqa: E402
 from zoo.estimators import FilterSettings, Flight, load_flight_recipe  # noqa: E402
 from zoo.estimators.fix import FixSearch  # noqa: E402
 from zoo.estimators.flight_plots import plot_flight  # noqa: E402
-from zoo.estimators.fly import fly_model, frame_fixers, summarise  # noqa: E402
+from zoo.estimators.fly import fly_model, frame_fixers, split_estimators, summarise  # noqa: E402
+from zoo.estimators.landmark_mixtures import check_params  # noqa: E402
 from zoo.estimators.navigation import error_summary  # noqa: E402
 from zoo.runtime import DensityModel  # noqa: E402
 
 FAMILIES = ("fixed-gaussian", "gaussian", "gmm", "discretized", "flow")
+CAPS = (1, 2, 4, 8, 16)
 TARGETS = {
     "fix_cep50_reduction": 0.50,
     "filter_cep50_reduction": 0.30,
@@ -67,6 +73,8 @@ TARGETS = {
     "simulator_frames_per_cpu_s": 20.0,
     "other_fix_cep50_within": 0.10,
     "other_fix_ms": 10.0,
+    "gsf_cep50_within": 0.10,
+    "gsf_update_ms": 3.0,
 }
 
 
@@ -144,24 +152,82 @@ def load_models(folders) -> dict:
 
 
 def fly_seeds(recipe, seeds, models, settings, console, figures=None, estimators=()) -> list:
-    """Every model over the flight of each seed, with the other per-frame fixes `estimators`
-    for the models that suit them; the per-seed results of `summarise`, and the first seed's
-    figures in `figures` if given."""
+    """Every model over the flight of each seed, with the other per-frame fixes of
+    `estimators` for the models that suit them, and each filter of `estimators` (gsf, ekf)
+    flown in a loop of its own, as `<model> · <filter>`, for the models with params; the
+    per-seed results of `summarise`, and the first seed's figures in `figures` if given."""
+    fixes, filters = split_estimators(estimators)
     results = []
     for seed in seeds:
         flight = Flight.from_recipe(dataclasses.replace(recipe, seed=seed))
         search = FixSearch.for_matcher(flight.config)
         runs = {}
         for name, model in models.items():
-            started = time.perf_counter()
-            others = [e for e in estimators if suits(model, e)]
-            runs[name] = fly_model(flight, model, settings, search, estimators=others)
-            console.print(f"seed {seed}: {name} in {time.perf_counter() - started:.1f} s")
+            kinds = ["particle", *(kind for kind in filters if has_params(model))]
+            for kind in kinds:
+                key = name if kind == "particle" else f"{name} · {kind}"
+                started = time.perf_counter()
+                others = [e for e in fixes if suits(model, e)] if kind == "particle" else []
+                runs[key] = fly_model(flight, model, settings, search, estimators=others,
+                                      filter=kind)  # fmt: skip
+                console.print(f"seed {seed}: {key} in {time.perf_counter() - started:.1f} s")
         results.append(summarise(flight, runs, settings, search))
         if figures is not None and seed == seeds[0]:
             figures.mkdir(parents=True, exist_ok=True)
             plot_flight(flight, results[-1], figures)
     return results
+
+
+def has_params(model) -> bool:
+    """Whether `model` can drive the Gaussian-sum filter and the EKF."""
+    try:
+        check_params(model)
+    except InputError:
+        return False
+    return True
+
+
+def filter_rows(rows: dict) -> dict:
+    """Each filter row (`<model> · <filter>`) beside its model's particle filter: the CEP50
+    ratio, the lost-track episodes of both, and the update's time of both."""
+    compared = {}
+    for key, row in rows.items():
+        if " · " not in key:
+            continue
+        name, kind = key.split(" · ")
+        particle = rows[name]
+        compared[key] = {
+            "model": name,
+            "filter": kind,
+            "cep50": row["filter"]["cep50"],
+            "particle_cep50": particle["filter"]["cep50"],
+            "cep50_ratio": row["filter"]["cep50"] / particle["filter"]["cep50"],
+            "p90": row["filter"]["p90"],
+            "particle_p90": particle["filter"]["p90"],
+            "lost_episodes": row["filter"]["lost_episodes"],
+            "particle_lost_episodes": particle["filter"]["lost_episodes"],
+            "coverage_95": row["filter"]["coverage_95"],
+            "nees_mean": row["filter"]["nees_mean"],
+            "update_ms": row["time_ms"]["update"]["median"],
+            "particle_update_ms": particle["time_ms"]["update"]["median"],
+        }
+    return compared
+
+
+def filter_table(title: str, compared: dict) -> Table:
+    out = Table(title=title)
+    columns = ("filter", "CEP50", "PF CEP50", "ratio", "p90", "PF p90", "lost", "PF lost",
+               "95% cover", "NEES", "update ms", "PF update ms")  # fmt: skip
+    for column in columns:
+        out.add_column(column, justify="left" if column == "filter" else "right")
+    for key, c in compared.items():
+        out.add_row(
+            key, f"{c['cep50']:.4f}", f"{c['particle_cep50']:.4f}", f"{c['cep50_ratio']:.2f}",
+            f"{c['p90']:.4f}", f"{c['particle_p90']:.4f}", str(c["lost_episodes"]),
+            str(c["particle_lost_episodes"]), f"{c['coverage_95']:.1%}",
+            f"{c['nees_mean']:.2f}", f"{c['update_ms']:.1f}", f"{c['particle_update_ms']:.1f}",
+        )  # fmt: skip
+    return out
 
 
 def suits(model, estimator) -> bool:
@@ -302,14 +368,37 @@ def stress(args, console) -> None:
         if args.frames is not None:
             recipe = dataclasses.replace(recipe, frames=args.frames)
         seeds = [recipe.seed + k for k in range(args.stress_seeds)]
-        per_seed = fly_seeds(recipe, seeds, models, settings, console)
-        rows, _ = pooled_rows(per_seed, models)
+        per_seed = fly_seeds(recipe, seeds, models, settings, console, estimators=args.estimator)
+        rows, _ = pooled_rows(per_seed, list(per_seed[0]["models"]))
         for name, row in rows.items():
             row["reacquisition"] = reacquisition_summary(per_seed, name)
-        flights[recipe.name] = {"recipe": str(path), "seeds": seeds, "models": rows}
+        filters = filter_rows(rows)
+        flights[recipe.name] = {
+            "recipe": str(path),
+            "seeds": seeds,
+            "models": rows,
+            "filters_vs_particle": filters,
+        }
         console.print(table(f"{recipe.name}: seeds {seeds}, {recipe.frames} frames", rows))
         console.print(reacquisition_table(recipe.name, rows))
+        if filters:
+            console.print(filter_table(f"{recipe.name}: beside the particle filter", filters))
+        for key, compared in filters.items():
+            # No lost track where the particle filter keeps it.
+            targets.append(
+                {
+                    "flight": recipe.name,
+                    "model": key,
+                    "values": compared,
+                    "met": {
+                        "lost": compared["lost_episodes"] == 0
+                        or compared["particle_lost_episodes"] > 0
+                    },
+                }
+            )
         for name, row in rows.items():
+            if " · " in name:
+                continue
             family, dataset = name.split(".", 1)
             baseline = rows.get(f"fixed-gaussian.{dataset}")
             if family == "fixed-gaussian" or baseline is None:
@@ -321,7 +410,12 @@ def stress(args, console) -> None:
         console.print(f"{verdict} {target['flight']}: {target['model']} {' '.join(missed)}")
     results = {
         "suite": "stress",
-        "command": "python benchmarks/flight.py --suite stress",
+        "command": " ".join(
+            [
+                "python benchmarks/flight.py --suite stress",
+                *(f"--estimator {e}" for e in args.estimator),
+            ]
+        ),  # fmt: skip
         "filter": dataclasses.asdict(settings),
         "machine": {**describe_machine(), "load_average": list(os.getloadavg())},
         "flights": flights,
@@ -405,7 +499,13 @@ def main() -> None:
         help="export folders [every export/<family>.<dataset> there is]",
     )
     parser.add_argument("--particles", type=int, default=1000)
-    parser.add_argument("--estimator", action="append", default=[], help="also fix with: gtsam")
+    parser.add_argument(
+        "--estimator",
+        action="append",
+        default=[],
+        help="also fix with gtsam, or fly each model with params in a loop of gsf (the "
+        "Gaussian-sum filter) or ekf beside the particle filter",
+    )
     parser.add_argument("--json", type=Path, default=None, help="[benchmarks/results/"
                         "flight.json, or flight_stress.json for the stress suite]")  # fmt: skip
     args = parser.parse_args()
@@ -429,14 +529,15 @@ def main() -> None:
 
     figures = args.json.with_suffix("")
     per_seed = fly_seeds(recipe, args.seeds, models, settings, console, figures, args.estimator)
-    rows, best_fix = pooled_rows(per_seed, models)
+    rows, best_fix = pooled_rows(per_seed, list(per_seed[0]["models"]))
+    filters = filter_rows(rows)
     dead_reckoning = error_summary(
         np.concatenate([s["dead_reckoning"]["series"] for s in per_seed])
     )
     console.print(f"dead reckoning: CEP50 {dead_reckoning['cep50']:.2f} px")
 
     baseline_name = f"fixed-gaussian.{args.dataset}"
-    learned = [name for name in rows if name != baseline_name]
+    learned = [name for name in rows if name != baseline_name and " · " not in name]
     best = min(learned, key=lambda name: rows[name]["fix"]["cep50"])
     baseline = rows[baseline_name]
     reductions = {
@@ -465,14 +566,27 @@ def main() -> None:
         errors = np.concatenate([s["models"][best]["series"]["filter_error"] for s in runs])
         ablation[label] = pooled(runs, best, best_fix, float(np.median(errors)))
 
+    # The Gaussian-sum filter's component cap M against its error and time, with the gmm.
+    caps = {}
+    gmm = f"gmm.{args.dataset}"
+    if "gsf" in args.estimator and gmm in models:
+        for cap in CAPS:
+            variant = dataclasses.replace(settings, components=cap)
+            runs = fly_seeds(recipe, args.seeds, {gmm: models[gmm]}, variant, console, None,
+                             ["gsf"])  # fmt: skip
+            errors = np.concatenate(
+                [s["models"][f"{gmm} · gsf"]["series"]["filter_error"] for s in runs]
+            )
+            caps[cap] = pooled(runs, f"{gmm} · gsf", best_fix, float(np.median(errors)))
+
     simulator = simulator_speed(recipe, 100)
     floor = inlier_mean_floor(recipe, args.seeds)
     console.print(
         f"inlier-mean oracle fix: CEP50 {floor['cep50']:.4f}, p90 {floor['p90']:.4f} px over "
         f"{floor['inliers_per_frame']:.1f} inliers a frame"
     )
-    flow = [name for name in rows if name.startswith("flow.")]
-    fast = [name for name in rows if name.split(".")[0] in ("gaussian", "gmm", "discretized")]
+    flow = [name for name in learned if name.startswith("flow.")]
+    fast = [name for name in learned if name.split(".")[0] in ("gaussian", "gmm", "discretized")]
     coverage = [rows[name]["filter"]["coverage_95"] for name in learned]
     low, high = TARGETS["coverage_95"]
     targets = [
@@ -527,6 +641,28 @@ def main() -> None:
                 ),
             }
         )
+    gsf = filters.get(f"gmm.{args.dataset} · gsf")
+    if gsf is not None:  # Targets for the Gaussian-sum filter only where it flew the gmm.
+        targets += [
+            {
+                "target": f"gsf filter CEP50 of gmm.{args.dataset} above its particle filter's",
+                "value": gsf["cep50_ratio"] - 1,
+                "limit": TARGETS["gsf_cep50_within"],
+                "met": gsf["cep50_ratio"] - 1 <= TARGETS["gsf_cep50_within"],
+            },
+            {
+                "target": f"gsf update of gmm.{args.dataset}, ms per frame",
+                "value": gsf["update_ms"],
+                "limit": TARGETS["gsf_update_ms"],
+                "met": gsf["update_ms"] <= TARGETS["gsf_update_ms"],
+            },
+            {
+                "target": f"95% ellipse coverage of gmm.{args.dataset}'s gsf",
+                "value": gsf["coverage_95"],
+                "limit": list(TARGETS["coverage_95"]),
+                "met": low <= gsf["coverage_95"] <= high,
+            },
+        ]
     for name, row in rows.items():
         for other, fixed in row["other_fixes"].items():
             excess = fixed["cep50"] / row["fix"]["cep50"] - 1
@@ -547,6 +683,12 @@ def main() -> None:
 
     console.print(table(f"{recipe.name}: seeds {args.seeds}, {recipe.frames} frames each", rows))
     console.print(table(f"{best}: the filter's variants", ablation))
+    if filters:
+        console.print(filter_table("the Gaussian filters beside the particle filter", filters))
+    if caps:
+        console.print(
+            table(f"{gmm} · gsf: the component cap M", {f"M = {m}": r for m, r in caps.items()})
+        )
     for target in targets:
         console.print(
             f"{'met ' if target['met'] else 'MISS'} {target['target']}: {target['value']}"
@@ -566,6 +708,8 @@ def main() -> None:
         "models": rows,
         "dead_reckoning": dead_reckoning,
         "reductions_vs_baseline": reductions,
+        "filters_vs_particle": filters,
+        "gsf_component_caps": caps,
         "best_learned": best,
         "filter_variants": ablation,
         "simulator": simulator,

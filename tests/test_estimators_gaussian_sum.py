@@ -8,6 +8,7 @@ from scipy.stats import multivariate_normal
 import zoo.estimators.gaussian_sum as gaussian_sum
 from zoo.errors import InputError
 from zoo.estimators.ekf import RobustKalmanFilter
+from zoo.estimators.frame_error import frame_error_posterior
 from zoo.estimators.gaussian_sum import GaussianSumFilter, moments
 from zoo.estimators.landmark_mixtures import LandmarkMixtures, check_params, landmark_mixtures
 
@@ -213,3 +214,28 @@ def test_bad_input_is_refused_in_one_line():
             landmark_mixtures(_Params(covariance), surfaces, points, points)
     with pytest.raises(InputError, match="not symmetric positive definite"):
         landmark_mixtures(_Params(np.full((2, 2), np.nan)), surfaces, points, points)
+
+
+def test_the_shared_error_posterior_is_the_kalman_filter_of_position_and_bias():
+    # The position h and the frame's shared bias b as one 4-D state, measured by y = h + b + v:
+    # its Kalman update's marginal of h is what the filters get by measuring u = h + b.
+    rng = np.random.default_rng(5)
+    m, P, Q = rng.normal(0, 1, 2), *_covariances(rng, 2)
+    y, R = rng.normal(0, 1, (3, 2)), _covariances(rng, 3, 0.3)
+    joint_mean, joint = np.concatenate([m, np.zeros(2)]), np.zeros((4, 4))
+    joint[:2, :2], joint[2:, 2:] = P, Q
+    H = np.hstack([np.eye(2), np.eye(2)])
+    u_mean, u_covariance = m, P + Q
+    for yk, Rk in zip(y, R, strict=True):
+        S = H @ joint @ H.T + Rk
+        gain = joint @ H.T @ np.linalg.inv(S)
+        joint_mean = joint_mean + gain @ (yk - H @ joint_mean)
+        joint = joint - gain @ S @ gain.T
+        u_mean, u_covariance = _kalman(u_mean, u_covariance, yk, Rk)
+    means, covariances = frame_error_posterior(m, P, Q, u_mean[None], u_covariance[None])
+    np.testing.assert_allclose(means[0], joint_mean[:2], rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(covariances[0], joint[:2, :2], rtol=1e-10, atol=1e-12)
+    # Without a shared error it is the update itself.
+    means, covariances = frame_error_posterior(m, P, np.zeros((2, 2)), u_mean[None], R[:1])
+    np.testing.assert_allclose(means[0], u_mean, rtol=1e-12)
+    np.testing.assert_allclose(covariances[0], R[0], rtol=1e-12)

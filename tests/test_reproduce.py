@@ -12,7 +12,6 @@ from zoo.errors import InputError
 from zoo.registry.catalogue import catalogue
 from zoo.reproduce import PAPER, TABLES, reproduce, select_cells
 from zoo.reproduce.cell import LOG_PROB, RECORD, _train
-from zoo.reproduce.cells import ensemble_of
 from zoo.reproduce.run import QUICK_SPLITS, column_recipe
 from zoo.reproduce.run import _task as cell_task
 
@@ -41,7 +40,7 @@ def test_every_cell_has_a_family_and_every_paper_row_a_value():
     picked = select_cells(TABLES["table2"], ["trn-synthetic"], ["gmm", "discretized"])
     assert [cell.name for cell in picked] == ["gmm", "discretized"]
     ensembles = select_cells(TABLES["table1"], None, ["ensemble"])
-    assert [(cell.column, cell.name) for cell in ensembles] == [("scalar-k2", "gmm-ensemble")]
+    assert [cell.name for cell in ensembles] == ["gmm-ensemble"] * len(TABLES["table1"].columns)
 
 
 @pytest.mark.slow
@@ -168,7 +167,8 @@ def test_a_root_holding_another_recipe_under_the_same_name_is_refused(tmp_path):
 
 
 def test_the_tables_ensembles_are_five_seeds_of_their_gmm_rows():
-    for table, column in (("table1", "scalar-k2"), ("table2", "trn-synthetic")):
+    columns = [("table1", column) for column in TABLES["table1"].columns]
+    for table, column in [*columns, ("table2", "trn-synthetic")]:
         cells = {cell.name: cell for cell in select_cells(TABLES[table], [column], None)}
         gmm, ensemble = cells["gmm"], cells["gmm-ensemble"]
         assert (ensemble.family, ensemble.member_family, ensemble.seeds) == ("ensemble", "gmm", 5)
@@ -176,12 +176,10 @@ def test_the_tables_ensembles_are_five_seeds_of_their_gmm_rows():
 
 
 @pytest.mark.slow
-def test_an_ensemble_cell_trains_its_seeds_then_combines_them(tmp_path, monkeypatch):
+def test_an_ensemble_cell_trains_its_seeds_then_combines_them(tmp_path):
     # Param-k1's gmm in five seeds, of which --quick trains two: the tables' path, at less cost.
     table = TABLES["table1"]
-    (gmm,) = select_cells(table, ["param-k1"], ["gmm"])
-    cells = (*table.cells, ensemble_of(gmm))
-    monkeypatch.setitem(TABLES, "table1", dataclasses.replace(table, cells=cells))
+    (cell,) = select_cells(table, ["param-k1"], ["gmm-ensemble"])
     result = reproduce("table1", root=tmp_path, columns=["param-k1"], rows=["ensemble"],
                        quick=True)  # fmt: skip
     folder = tmp_path / "param-k1" / "gmm-ensemble"
@@ -211,7 +209,7 @@ def test_an_ensemble_cell_trains_its_seeds_then_combines_them(tmp_path, monkeypa
     weights = [(m / "model.safetensors").stat().st_mtime_ns for m in [folder, *members]]
     recipe = column_recipe("param-k1", quick=True)
     dataset = (tmp_path / "datasets" / recipe.name / recipe.version, recipe.hash)
-    task = cell_task(cells[-1], dataset, tmp_path, tmp_path / "cards", table, quick=True)
+    task = cell_task(cell, dataset, tmp_path, tmp_path / "cards", table, quick=True)
     _train(task)
     assert [(m / "model.safetensors").stat().st_mtime_ns for m in [folder, *members]] == weights
     other = json.loads((folder / "config.json").read_text())

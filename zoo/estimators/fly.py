@@ -50,6 +50,7 @@ from zoo.estimators.ekf import RobustKalmanFilter
 from zoo.estimators.fix import FixSearch, frame_fix
 from zoo.estimators.flight import Flight, Observation
 from zoo.estimators.flight_recipe import FlightRecipe, load_flight_recipe
+from zoo.estimators.frame_error import frame_error_posterior
 from zoo.estimators.gaussian_sum import GaussianSumFilter
 from zoo.estimators.landmark_mixtures import check_params, landmark_mixtures
 from zoo.estimators.likelihood import FrameLikelihood, LandmarkLikelihood
@@ -108,6 +109,11 @@ class FilterSettings:
             resampling).
         components: The Gaussian-sum filter's cap :math:`M` on its components after each
             landmark (:data:`FILTERS`).
+        frame_error: The standard deviation per axis, in pixels, of the error a frame's
+            landmarks share, which the Gaussian filters of :data:`FILTERS` model
+            (:mod:`zoo.estimators.frame_error`); 0 for independent landmarks. 0.02 px was
+            chosen on the benchmark recipe's own seed (7373, which the benchmark's seeds leave
+            out) as the value at which the gmm's Gaussian-sum filter has a mean NEES of 2.
     """
 
     particles: int = 1000
@@ -120,6 +126,7 @@ class FilterSettings:
     reacquire_support: int = 3
     seed: int = 0
     components: int = 8
+    frame_error: float = 0.02
 
     def __post_init__(self) -> None:
         if self.particles < 10:
@@ -136,6 +143,10 @@ class FilterSettings:
             raise InputError(
                 f"the Gaussian-sum filter needs a component cap of at least 1, got "
                 f"{self.components}"
+            )
+        if not self.frame_error >= 0:
+            raise InputError(
+                f"the frame's shared error must be at least 0 px, got {self.frame_error}"
             )
         if self.reacquire_support < 1:
             raise InputError(
@@ -349,6 +360,9 @@ class _GaussianLoop:
         )
         # A uniform over the search square, by its moments.
         self.lost_covariance = np.eye(2) * (2 * search.radius) ** 2 / 12
+        self.frame_covariance = (
+            np.eye(2) * settings.frame_error**2 if settings.frame_error > 0 else None
+        )
 
     @property
     def mean(self) -> np.ndarray:
@@ -371,7 +385,7 @@ class _GaussianLoop:
         seconds = time.perf_counter() - started
         settings = self.settings
         if self.kind == "ekf":
-            self.filter.update(mixtures)
+            self._shared_error(lambda: self.filter.update(mixtures))
             return _Update(False, 0.0, seconds)
         if (
             settings.lost_probability > 0
@@ -379,10 +393,33 @@ class _GaussianLoop:
             and _support(observation, fix.position) >= settings.reacquire_support
         ):
             self.filter.add(settings.lost_probability, self.filter.mean, self.lost_covariance)
-        self.filter.update(mixtures)
+        self._shared_error(lambda: self.filter.update(mixtures))
         lost_mass = self.filter.lost_mass
         self.filter.lost[:] = 0.0
         return _Update(False, lost_mass, seconds)
+
+    def _shared_error(self, update: Callable[[], Any]) -> None:
+        # The frame's landmarks measure the position plus the error they share
+        # (zoo.estimators.frame_error): the belief is widened by it before them, and
+        # brought back to the position after.
+        if self.frame_covariance is None:
+            update()
+            return
+        f, Q = self.filter, self.frame_covariance
+        mean, covariance = f.mean, f.covariance
+        if self.kind == "ekf":
+            f.covariance = f.covariance + Q
+            update()
+            means, covariances = frame_error_posterior(
+                mean, covariance, Q, f.mean[None], f.covariance[None]
+            )
+            f.mean, f.covariance = means[0], covariances[0]
+        else:
+            f.covariances = f.covariances + Q
+            update()
+            f.means, f.covariances = frame_error_posterior(
+                mean, covariance, Q, f.means, f.covariances
+            )
 
 
 def fly_model(

@@ -57,15 +57,7 @@ r"""After each landmark the lightest components whose normalised weights sum to 
 are dropped: each landmark's pruning moves the belief by at most this in total variation."""
 
 
-def _det(matrices: np.ndarray) -> np.ndarray:
-    return matrices[..., 0, 0] * matrices[..., 1, 1] - matrices[..., 0, 1] * matrices[..., 1, 0]
-
-
-def _inverse(matrices: np.ndarray) -> np.ndarray:
-    adjugate = np.empty_like(matrices)
-    adjugate[..., 0, 0], adjugate[..., 1, 1] = matrices[..., 1, 1], matrices[..., 0, 0]
-    adjugate[..., 0, 1], adjugate[..., 1, 0] = -matrices[..., 0, 1], -matrices[..., 1, 0]
-    return adjugate / _det(matrices)[..., None, None]
+_LOG_2PI = np.log(2 * np.pi)
 
 
 def moments(
@@ -84,24 +76,27 @@ def moments(
 def _pair_cost(
     weights: np.ndarray,
     means: np.ndarray,
-    covariances: np.ndarray,
+    pa: np.ndarray,
+    pb: np.ndarray,
+    pd: np.ndarray,
+    log_det: np.ndarray,
     rows: np.ndarray,
     columns: np.ndarray,
 ) -> np.ndarray:
     r"""Runnalls' cost :math:`B_{ij}` :math:`(|rows|, |columns|)` of merging each component
-    ``rows[a]`` with each ``columns[b]`` by their moments."""
-    wi, wj = weights[rows][:, None], weights[columns][None, :]
+    ``rows[a]`` with each ``columns[b]`` by their moments, from the covariances' entries
+    ``pa, pb, pd`` and log determinants."""
+    wi, wj = weights[rows, None], weights[columns]
     total = wi + wj
     fi, fj = wi / total, wj / total
-    difference = means[rows][:, None] - means[columns][None, :]
-    covariance = (
-        fi[..., None, None] * covariances[rows][:, None]
-        + fj[..., None, None] * covariances[columns][None, :]
-        + (fi * fj)[..., None, None] * difference[..., :, None] * difference[..., None, :]
-    )
-    log_det = np.log(_det(covariances))
+    fij = fi * fj
+    dx = means[rows, 0, None] - means[columns, 0]
+    dy = means[rows, 1, None] - means[columns, 1]
+    ca = fi * pa[rows, None] + fj * pa[columns] + fij * dx * dx
+    cb = fi * pb[rows, None] + fj * pb[columns] + fij * dx * dy
+    cd = fi * pd[rows, None] + fj * pd[columns] + fij * dy * dy
     return 0.5 * (
-        total * np.log(_det(covariance)) - wi * log_det[rows][:, None] - wj * log_det[columns]
+        total * np.log(ca * cd - cb * cb) - wi * log_det[rows, None] - wj * log_det[columns]
     )
 
 
@@ -185,25 +180,30 @@ class GaussianSumFilter:
         return log_likelihood, cost
 
     def _landmark(self, mixtures: LandmarkMixtures, landmark: int) -> float:
+        # Every pair (prior i, measurement n) at once, the 2 x 2 algebra written out on the
+        # matrices' entries: the arrays are small, so numpy's per-call cost is the update's.
         m, P = self.means, self.covariances
+        mx, my = m[:, 0, None], m[:, 1, None]
+        pa, pb, pd = P[:, 0, 0, None], P[:, 0, 1, None], P[:, 1, 1, None]
         y, R = mixtures.mean[landmark], mixtures.covariance[landmark]
-        S = P[:, None] + R[None]
-        innovation = y[None] - m[:, None]
-        S_inverse = _inverse(S)
-        gain = P[:, None] @ S_inverse
-        quadratic = np.einsum("inj,injk,ink->in", innovation, S_inverse, innovation)
+        sa, sb, sd = pa + R[:, 0, 0], pb + R[:, 0, 1], pd + R[:, 1, 1]
+        det = sa * sd - sb * sb
+        ia, ib, id_ = sd / det, -sb / det, sa / det
+        dx, dy = y[:, 0] - mx, y[:, 1] - my
+        k00, k01 = pa * ia + pb * ib, pa * ib + pb * id_
+        k10, k11 = pb * ia + pd * ib, pb * ib + pd * id_
+        c00 = pa - k00 * pa - k01 * pb
+        c01 = pb - k00 * pb - k01 * pd
+        c11 = pd - k10 * pb - k11 * pd
         with np.errstate(divide="ignore"):
             log_measurement = np.log(mixtures.weight[landmark])
             log_prior = np.log(self.weights)
+        quadratic = ia * dx * dx + 2 * ib * dx * dy + id_ * dy * dy
         log_weight = (
-            log_prior[:, None]
-            + log_measurement[None]
-            - np.log(2 * np.pi)
-            - 0.5 * np.log(_det(S))
-            - 0.5 * quadratic
+            log_prior[:, None] + log_measurement - _LOG_2PI - 0.5 * (np.log(det) + quadratic)
         )
-        means = m[:, None] + np.einsum("injk,ink->inj", gain, innovation)
-        covariances = P[:, None] - gain @ P[:, None]
+        means = np.stack([mx + k00 * dx + k01 * dy, my + k10 * dx + k11 * dy], -1)
+        covariances = np.stack([c00, c01, c01, c11], -1)
         log_weights = [log_weight.ravel()]
         parts_means, parts_covariances = [means.reshape(-1, 2)], [covariances.reshape(-1, 2, 2)]
         lost = [np.repeat(self.lost, len(y))]
@@ -240,34 +240,37 @@ class GaussianSumFilter:
         order = np.argsort(self.weights)
         dropped = np.cumsum(self.weights[order]) <= PRUNE
         if dropped.any():
-            keep = np.ones(len(self.weights), dtype=bool)
-            keep[order[dropped]] = False
-            self._select(keep)
+            self._select(order[dropped.sum() :])
         n, M = len(self.weights), self.components
         if n <= M:
             return 0.0
-        weights, means, covariances = self.weights, self.means, self.covariances
-        heaviest = np.argsort(weights)[::-1]
-        seeds, rest = heaviest[:M], heaviest[M:]
-        cost = _pair_cost(weights, means, covariances, rest, seeds)
+        # The heaviest M, the seeds, come last in the ascending order of the survivors.
+        order = np.argsort(self.weights)
+        seeds, rest = order[n - M :], order[: n - M]
+        weights, means, P = self.weights, self.means, self.covariances
+        pa, pb, pd = P[:, 0, 0], P[:, 0, 1], P[:, 1, 1]
+        log_det = np.log(pa * pd - pb * pb)
         group = np.empty(n, dtype=np.int64)
         group[seeds] = np.arange(M)
-        group[rest] = np.argmin(cost, axis=1)
-        total = np.bincount(group, weights, minlength=M)
-        mean = np.stack([np.bincount(group, weights * means[:, k], M) for k in (0, 1)], 1)
-        mean /= total[:, None]
-        spread = means - mean[group]
-        second = covariances + spread[:, :, None] * spread[:, None, :]
-        covariance = np.zeros((M, 2, 2))
-        np.add.at(covariance, group, weights[:, None, None] * second)
-        covariance /= total[:, None, None]
-        lost = np.bincount(group, weights * self.lost, M) / total
-        bound = 0.5 * (total @ np.log(_det(covariance)) - weights @ np.log(_det(covariances)))
-        self.weights, self.means, self.covariances, self.lost = total, mean, covariance, lost
+        group[rest] = np.argmin(_pair_cost(weights, means, pa, pb, pd, log_det, rest, seeds), 1)
+        total = np.bincount(group, weights, M)
+        share = weights / total[group]
+        mx = np.bincount(group, share * means[:, 0], M)
+        my = np.bincount(group, share * means[:, 1], M)
+        dx, dy = means[:, 0] - mx[group], means[:, 1] - my[group]
+        ca = np.bincount(group, share * (pa + dx * dx), M)
+        cb = np.bincount(group, share * (pb + dx * dy), M)
+        cd = np.bincount(group, share * (pd + dy * dy), M)
+        lost = np.bincount(group, share * self.lost, M)
+        bound = 0.5 * (total @ np.log(ca * cd - cb * cb) - weights @ log_det)
+        self.weights, self.lost = total, lost
+        self.means = np.stack([mx, my], -1)
+        self.covariances = np.stack([ca, cb, cb, cd], -1).reshape(M, 2, 2)
         return float(bound)
 
     def _select(self, keep: np.ndarray) -> None:
-        self.weights = self.weights[keep] / self.weights[keep].sum()
+        weights = self.weights[keep]
+        self.weights = weights / weights.sum()
         self.means, self.covariances, self.lost = (
             self.means[keep],
             self.covariances[keep],

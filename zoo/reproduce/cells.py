@@ -157,6 +157,7 @@ PAPER: dict[str, dict[str, dict[str, tuple[float | None, float | None]]]] = {
     },
 }
 
+
 # Settings per column. The scalar ones are benchmarks/train_families.py's, chosen on seed 0's
 # validation NLL: at K = 1 a 64-wide gmm encoder beat 32 and 128 (by less than the spread over
 # seeds); at K = 2 a peak rate of 3e-3 beat 1e-3, as spline couplings beat affine ones; the gmm
@@ -169,17 +170,33 @@ PAPER: dict[str, dict[str, dict[str, tuple[float | None, float | None]]]] = {
 # (scalar-k1 test gaps 0.006 to 0.039 over five seeds), and so did 6 on the gmm's K = 1
 # settings (a 64-wide encoder at a peak rate of 1e-3: 0.003 to 0.024); 6 on the K = 2 ones
 # (128 wide, 3e-3) took seeds 0 and 1 from validation NLLs 0.6706 / 0.6691 to 0.6543 / 0.6538.
+# On the parameter and image columns the sged-mixture takes the gmm's settings as they are,
+# epochs included (each chosen against that column's overfit), with 6 components. Every column
+# has the equal-weight ensemble of five seeds of its gmm.
+def _sged_mixture_like(gmm: Cell) -> Cell:
+    return Cell(
+        gmm.column,
+        "sged-mixture",
+        "sged-mixture",
+        gmm.training,
+        {**gmm.hyperparameters, "components": 6},
+        note="not in the paper: 6 MV-SGEDs, the gmm's settings",
+    )
+
+
+_SCALAR_K1_GMM = Cell(
+    "scalar-k1",
+    "gmm",
+    "gmm",
+    {"max_epochs": 300, "patience": 300},
+    {"components": 16, "width": 64},
+    paper_row="gmm",
+)
 _SCALAR_K1 = (
     Cell("scalar-k1", "fixed-gaussian", "fixed-gaussian"),
     Cell("scalar-k1", "gaussian", "gaussian", {"max_epochs": 200}, paper_row="gaussian"),
-    Cell(
-        "scalar-k1",
-        "gmm",
-        "gmm",
-        {"max_epochs": 300, "patience": 300},
-        {"components": 16, "width": 64},
-        paper_row="gmm",
-    ),
+    _SCALAR_K1_GMM,
+    ensemble_of(_SCALAR_K1_GMM),
     Cell("scalar-k1", "discretized", "discretized", {"max_epochs": 100}, paper_row="discretized"),
     Cell("scalar-k1", "flow", "flow", {"max_epochs": 150}, paper_row="flow"),
     Cell(
@@ -228,17 +245,19 @@ _SCALAR_K2 = (
         note="not in the paper: 6 MV-SGEDs, twice the truth's modes",
     ),
 )
+_SCALAR_K6_GMM = Cell(
+    "scalar-k6",
+    "gmm",
+    "gmm",
+    {"max_epochs": 200, "patience": 200, "learning_rate": 3e-3},
+    {"components": 16},
+    paper_row="gmm",
+)
 _SCALAR_K6 = (
     Cell("scalar-k6", "fixed-gaussian", "fixed-gaussian"),
     Cell("scalar-k6", "gaussian", "gaussian", {"max_epochs": 200}, paper_row="gaussian"),
-    Cell(
-        "scalar-k6",
-        "gmm",
-        "gmm",
-        {"max_epochs": 200, "patience": 200, "learning_rate": 3e-3},
-        {"components": 16},
-        paper_row="gmm",
-    ),
+    _SCALAR_K6_GMM,
+    ensemble_of(_SCALAR_K6_GMM),
     Cell(
         "scalar-k6",
         "flow",
@@ -247,32 +266,46 @@ _SCALAR_K6 = (
         {"coupling": "spline"},
         paper_row="flow",
     ),
+    Cell(
+        "scalar-k6",
+        "sged-mixture",
+        "sged-mixture",
+        {"max_epochs": 200, "patience": 200, "learning_rate": 3e-3},
+        {"components": 6},
+        note="not in the paper: 6 MV-SGEDs, the scalar columns' settings",
+    ),
+)
+_PARAM_K1_GMM = Cell(
+    "param-k1",
+    "gmm",
+    "gmm",
+    {"max_epochs": 30, "learning_rate": 3e-3},
+    {"components": 8},
+    paper_row="gmm",
 )
 _PARAM_K1 = (
     Cell("param-k1", "fixed-gaussian", "fixed-gaussian"),
     Cell("param-k1", "gaussian", "gaussian", {"max_epochs": 100}, paper_row="gaussian"),
-    Cell(
-        "param-k1",
-        "gmm",
-        "gmm",
-        {"max_epochs": 30, "learning_rate": 3e-3},
-        {"components": 8},
-        paper_row="gmm",
-    ),
+    _PARAM_K1_GMM,
+    ensemble_of(_PARAM_K1_GMM),
+    _sged_mixture_like(_PARAM_K1_GMM),
     Cell("param-k1", "discretized", "discretized", {"max_epochs": 50}, paper_row="discretized"),
     Cell("param-k1", "flow", "flow", {"max_epochs": 100}, paper_row="flow"),
+)
+_PARAM_K2_GMM = Cell(
+    "param-k2",
+    "gmm",
+    "gmm",
+    {"max_epochs": 30, "learning_rate": 3e-3},
+    {"components": 8},
+    paper_row="gmm",
 )
 _PARAM_K2 = (
     Cell("param-k2", "fixed-gaussian", "fixed-gaussian"),
     Cell("param-k2", "gaussian", "gaussian", {"max_epochs": 100}, paper_row="gaussian"),
-    Cell(
-        "param-k2",
-        "gmm",
-        "gmm",
-        {"max_epochs": 30, "learning_rate": 3e-3},
-        {"components": 8},
-        paper_row="gmm",
-    ),
+    _PARAM_K2_GMM,
+    ensemble_of(_PARAM_K2_GMM),
+    _sged_mixture_like(_PARAM_K2_GMM),
     Cell(
         "param-k2",
         "discretized",
@@ -289,17 +322,20 @@ _PARAM_K2 = (
         paper_row="flow",
     ),
 )
+_IMAGE_K2_GMM = Cell(
+    "image-k2",
+    "gmm",
+    "gmm",
+    {"max_epochs": 30, "learning_rate": 3e-3},
+    {"components": 5},
+    paper_row="gmm",
+)
 _IMAGE_K2 = (
     Cell("image-k2", "fixed-gaussian", "fixed-gaussian"),
     Cell("image-k2", "gaussian", "gaussian", {"max_epochs": 30}, paper_row="gaussian"),
-    Cell(
-        "image-k2",
-        "gmm",
-        "gmm",
-        {"max_epochs": 30, "learning_rate": 3e-3},
-        {"components": 5},
-        paper_row="gmm",
-    ),
+    _IMAGE_K2_GMM,
+    ensemble_of(_IMAGE_K2_GMM),
+    _sged_mixture_like(_IMAGE_K2_GMM),
     Cell(
         "image-k2",
         "discretized",
