@@ -188,14 +188,16 @@ def has_params(model) -> bool:
 
 
 def filter_rows(rows: dict) -> dict:
-    """Each filter row (`<model> · <filter>`) beside its model's particle filter: the CEP50
-    ratio, the lost-track episodes of both, and the update's time of both."""
+    """Each filter row (`<model> · <filter>`) beside its model's particle filter (the CEP50
+    ratio, the lost-track episodes of both, the update's time of both) and against the EKF
+    with the fixed Gaussian + background of its dataset, today's practice."""
     compared = {}
     for key, row in rows.items():
         if " · " not in key:
             continue
         name, kind = key.split(" · ")
         particle = rows[name]
+        practice = rows.get(f"fixed-gaussian.{name.split('.', 1)[1]} · ekf")
         compared[key] = {
             "model": name,
             "filter": kind,
@@ -210,6 +212,9 @@ def filter_rows(rows: dict) -> dict:
             "nees_mean": row["filter"]["nees_mean"],
             "update_ms": row["time_ms"]["update"]["median"],
             "particle_update_ms": particle["time_ms"]["update"]["median"],
+            "below_ekf_practice": None
+            if practice is None
+            else 1 - row["filter"]["cep50"] / practice["filter"]["cep50"],
         }
     return compared
 
@@ -217,7 +222,7 @@ def filter_rows(rows: dict) -> dict:
 def filter_table(title: str, compared: dict) -> Table:
     out = Table(title=title)
     columns = ("filter", "CEP50", "PF CEP50", "ratio", "p90", "PF p90", "lost", "PF lost",
-               "95% cover", "NEES", "update ms", "PF update ms")  # fmt: skip
+               "95% cover", "NEES", "update ms", "PF update ms", "below EKF practice")  # fmt: skip
     for column in columns:
         out.add_column(column, justify="left" if column == "filter" else "right")
     for key, c in compared.items():
@@ -226,6 +231,7 @@ def filter_table(title: str, compared: dict) -> Table:
             f"{c['p90']:.4f}", f"{c['particle_p90']:.4f}", str(c["lost_episodes"]),
             str(c["particle_lost_episodes"]), f"{c['coverage_95']:.1%}",
             f"{c['nees_mean']:.2f}", f"{c['update_ms']:.1f}", f"{c['particle_update_ms']:.1f}",
+            "—" if c["below_ekf_practice"] is None else f"{c['below_ekf_practice']:.1%}",
         )  # fmt: skip
     return out
 

@@ -201,6 +201,8 @@ def test_bad_input_gets_one_line_exit_2_and_keeps_earlier_results(
     assert "no estimator ukf; estimators: gsf, ekf, gtsam" in _one_line_error(capsys)
     assert _fly(models, out, "--estimator", "gsf", "--components", "0") == 2
     assert "needs a component cap of at least 1, got 0" in _one_line_error(capsys)
+    assert _fly(models, out, "--estimator", "ekf", "--frame-error", "-0.1") == 2
+    assert "shared error must be at least 0 px, got -0.1" in _one_line_error(capsys)
     assert _fly({**models, "flow": exported["flow"].folder}, out, "--estimator", "gsf") == 2
     assert "(flow) has no params graph: the Gaussian-sum filter and the EKF take" in (
         _one_line_error(capsys)

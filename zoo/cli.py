@@ -310,11 +310,24 @@ def fly_command(
     components: Annotated[
         int, typer.Option(help="The Gaussian-sum filter's cap on its components.")
     ] = 8,
+    frame_error: Annotated[
+        float,
+        typer.Option(
+            help="The error, px per axis, a frame's landmarks share, which gsf and ekf model "
+            "(0: independent landmarks)."
+        ),
+    ] = 0.02,
 ) -> None:
     r"""Fly every model in the loop of a simulated TRN flight, with dead reckoning beside."""
     from zoo.estimators import FilterSettings, flight_table, fly
 
-    settings = FilterSettings(particles=particles, stages=stages, seed=seed, components=components)
+    settings = FilterSettings(
+        particles=particles,
+        stages=stages,
+        seed=seed,
+        components=components,
+        frame_error=frame_error,
+    )
     results = fly(flight, model, out=out, settings=settings, estimators=estimator or ())
     console.print(flight_table(results))
     console.print(f"wrote {results['out']}/flight.json, tracks.png, errors.png and cdf.png")

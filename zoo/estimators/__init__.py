@@ -1,5 +1,5 @@
 r"""Estimators that embed :mod:`zoo.runtime`: landmark likelihoods, a per-frame fix, a particle
-filter and simulated TRN flights over :mod:`zoo.trn`.
+filter, a Gaussian-sum filter, a robust EKF and simulated TRN flights over :mod:`zoo.trn`.
 
 numpy, :mod:`zoo.runtime` and :mod:`zoo.trn` only: ``import zoo.estimators`` works where torch
 is not installed. The pieces compose as a TRN system's do, each with one job and each
@@ -11,6 +11,10 @@ swappable:
 - :func:`frame_fix` maximises it over the search range, coarse to fine: the per-frame fix;
 - :class:`ParticleFilter` predicts with odometry, weighs by the likelihood, resamples
   systematically on a low effective sample size and roughens;
+- :func:`landmark_mixtures` turns one ``params`` call into each landmark's Gaussian mixture
+  in the position, which :class:`GaussianSumFilter` multiplies into its mixture belief
+  (reduced to at most :math:`M` components) and :class:`RobustKalmanFilter` takes as one
+  Gaussian weighed against the background, as TRN systems' Kalman filters do;
 - :class:`Flight` simulates a TRN flight whose search windows are placed where the estimator
   predicts, and :func:`fly` flies models in that closed loop (``zoo fly``);
 - :mod:`~zoo.estimators.navigation` reports CEP50, percentiles, RMSE, lost track and NEES.
@@ -27,24 +31,31 @@ __all__ = [
     "Flight",
     "FlightRecipe",
     "FrameLikelihood",
+    "GaussianSumFilter",
     "LandmarkLikelihood",
+    "LandmarkMixtures",
     "Observation",
     "ParticleFilter",
+    "RobustKalmanFilter",
     "TerrainMap",
     "UpdateReport",
     "effective_sample_size",
     "flight_table",
     "fly",
     "frame_fix",
+    "landmark_mixtures",
     "load_flight_recipe",
     "normalise_log_weights",
     "systematic_resample",
 ]
 
+from .ekf import RobustKalmanFilter
 from .fix import Fix, FixSearch, frame_fix
 from .flight import Flight, Observation
 from .flight_recipe import FlightRecipe, load_flight_recipe
 from .fly import FilterSettings, flight_table, fly
+from .gaussian_sum import GaussianSumFilter
+from .landmark_mixtures import LandmarkMixtures, landmark_mixtures
 from .likelihood import FrameLikelihood, LandmarkLikelihood
 from .particle_filter import (
     ParticleFilter,

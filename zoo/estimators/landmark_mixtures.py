@@ -15,8 +15,8 @@ of the same weights, whose means and covariances are the components'. Their skew
 tails are lost; the particle filter, which scores the density itself, keeps them.
 
 References:
-    | Bayesian state estimation for tracking and guidance using the Bayesian sum approach
-    | (Alspach and Sorenson, 1972)
+    | Nonlinear Bayesian estimation using Gaussian sum approximations
+    | (Alspach and Sorenson, 1972) https://doi.org/10.1109/TAC.1972.1100034
 """
 
 __all__ = ["PARAMS_FAMILIES", "LandmarkMixtures", "check_params", "landmark_mixtures"]
