@@ -38,6 +38,9 @@ r"""The splits of ``--quick``'s datasets: enough rows to run every step, not to 
 _QUICK_TRAINING = {"max_epochs": 2, "patience": 2}
 _QUICK_SEEDS = 2
 r"""The members of each ensemble under ``--quick``: two test the ensemble's path as five do."""
+# --quick's flows and discretized models are small: the same code, where the full sizes made
+# their exports and benches half of the quick tables' time.
+_QUICK_HYPERPARAMETERS = {"flow": {"transforms": 2, "hidden": 32}, "discretized": {"bins": 15}}
 _QUICK_EVALUATION = {"calibration_rows": 100, "samples": 200}
 _BENCH_SECONDS = {False: 0.5, True: 0.01}
 
@@ -266,6 +269,9 @@ def _task(
     cell: Cell, dataset: tuple[Path, str], root: Path, cards: Path, table: Table, quick: bool
 ) -> CellTask:
     training = {**cell.training, **_QUICK_TRAINING} if quick else dict(cell.training)
+    if quick and cell.family in _QUICK_HYPERPARAMETERS:
+        small = {**cell.hyperparameters, **_QUICK_HYPERPARAMETERS[cell.family]}
+        cell = dataclasses.replace(cell, hyperparameters=small)
     if quick and cell.seeds > _QUICK_SEEDS:
         note = cell.note.replace(f"{cell.seeds} seeds", f"{_QUICK_SEEDS} seeds", 1)
         cell = dataclasses.replace(cell, seeds=_QUICK_SEEDS, note=note)
