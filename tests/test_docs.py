@@ -34,6 +34,7 @@ SHELL = {"sh", "bash", "shell", "console"}
 SLOW = {
     # page: a piece of each block that takes more than about ten seconds on two cores
     "docs/deployment.md": ["zoo bench gmm.trn-loop"],
+    "docs/estimators.md": ["--estimator gsf"],
 }
 
 FENCE = re.compile(r"^(?P<indent> *)(?P<fence>`{3,}|~{3,})\s*(?P<info>.*)$")
