@@ -44,6 +44,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import argparse  # noqa: E402
 import dataclasses  # noqa: E402
 import json  # noqa: E402
+import sys  # noqa: E402
 import time  # noqa: E402
 from importlib.metadata import version  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -416,12 +417,7 @@ def stress(args, console) -> None:
         console.print(f"{verdict} {target['flight']}: {target['model']} {' '.join(missed)}")
     results = {
         "suite": "stress",
-        "command": " ".join(
-            [
-                "python benchmarks/flight.py --suite stress",
-                *(f"--estimator {e}" for e in args.estimator),
-            ]
-        ),  # fmt: skip
+        "command": " ".join(["python", *sys.argv]),
         "filter": dataclasses.asdict(settings),
         "machine": {**describe_machine(), "load_average": list(os.getloadavg())},
         "flights": flights,
