@@ -5,7 +5,8 @@ Reads the run folders benchmarks/train_families.py leaves, of the --seeds that h
 the first it gives the paired gap NLL_model - NLL_true on the first --rows training rows and on
 the test rows: a training gap far below the test gap means the model fits draws of the training
 set that the truth does not have. For m = 1 .. M seeds it gives the test gap of their
-equal-weight mixture, log (1/m) sum_i p_i: what averaging out the seeds' own variance buys.
+equal-weight mixture, log (1/m) sum_i p_i: what averaging out the seeds' own variance buys,
+and its log density above the first run's, paired row by row, with its standard error.
 Rows where a bounded model gives -inf are left out, as in `zoo eval`. Prints a table and writes
 benchmarks/results/generalisation_gap.json.
 
@@ -46,10 +47,19 @@ def gaps(folders: list[Path], rows: int) -> dict:
         return {"gap": summary["gap"], "gap_se": summary["gap_se"]}
 
     test_log_probs = np.stack([scored(folder, test) for folder in folders])
-    ensembles = [
-        gap(np.logaddexp.reduce(test_log_probs[:m], axis=0) - math.log(m), test)
-        for m in range(1, len(folders) + 1)
-    ]
+
+    def ensemble(m: int) -> dict:
+        # The mixture's log density above the first run's, paired row by row.
+        log_prob = np.logaddexp.reduce(test_log_probs[:m], axis=0) - math.log(m)
+        kept = np.isfinite(log_prob) & np.isfinite(test_log_probs[0])
+        gain = log_prob[kept] - test_log_probs[0][kept]
+        return {
+            **gap(log_prob, test),
+            "below_first": float(gain.mean()),
+            "below_first_se": float(gain.std(ddof=1) / math.sqrt(len(gain))),
+        }
+
+    ensembles = [ensemble(m) for m in range(1, len(folders) + 1)]
     return {
         "dataset": dataset.identifier,
         "family": config["family"],
@@ -89,7 +99,9 @@ def main() -> None:
     args.json.write_text(json.dumps({"results": results}, indent=2))
 
     table = Table(title="gap to the truth (nats): training rows, test rows, ensembles of seeds")
-    for column in ("dataset", "family", "seeds", "train gap", "test gap", "test gap of 1 .. M"):
+    columns = ("dataset", "family", "seeds", "train gap", "test gap", "test gap of 1 .. M",
+               "M seeds below the first")  # fmt: skip
+    for column in columns:
         table.add_column(column)
     for row in results:
         table.add_row(
@@ -99,6 +111,8 @@ def main() -> None:
             f"{row['train']['gap']:.4f} ± {row['train']['gap_se']:.4f}",
             f"{row['test']['gap']:.4f} ± {row['test']['gap_se']:.4f}",
             ", ".join(f"{e['gap']:.4f}" for e in row["ensembles"]),
+            f"{row['ensembles'][-1]['below_first']:.4f} ± "
+            f"{row['ensembles'][-1]['below_first_se']:.4f}",
         )
     Console(width=120).print(table)
 
