@@ -20,7 +20,7 @@ demo: $(STAMP)
 # The fast tier: every command and every family, under 5 minutes on two cores. test-all adds
 # the tests marked slow (subprocesses, interrupts, torchrun, end-to-end reproduce, large builds).
 test: $(STAMP) lint
-	$(PY) -m pytest -n auto --dist loadfile -m "not slow"
+	$(PY) -m pytest -n auto --dist loadfile -m "not slow" --durations=15
 
 test-all: $(STAMP) lint
 	$(PY) -m pytest -n auto --dist loadfile

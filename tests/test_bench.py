@@ -62,7 +62,8 @@ def test_every_graph_both_engines_and_the_targets(exported):
     assert all(isinstance(t["met"], bool) for t in results["targets"])
     assert results["torch"].startswith("torch") and results["torch_skipped"] is None
     check = results["range_check"]
-    assert 0 < check["batch1_us"] < check["frame_us"]
+    # Vectorised over the frame's surfaces: far below a check per surface.
+    assert 0 < check["batch1_us"] and 0 < check["frame_us"] < 10 * check["batch1_us"]
     text = _text(results)
     for expected in ("log_prob", "params", "TRN grid_log_prob", "batch-1 log_prob median",
                      "range check", "floor, an identity graph", "resident memory"):  # fmt: skip
