@@ -289,13 +289,30 @@ class _Update:
     likelihood_seconds: float
 
 
-class _ParticleLoop:
+class _Loop:
+    r"""A filter as the loop drives it: its belief's moments, and the odometry's prediction."""
+
+    filter: Any
+
+    @property
+    def mean(self) -> np.ndarray:
+        return self.filter.mean
+
+    @property
+    def covariance(self) -> np.ndarray:
+        return self.filter.covariance
+
+    def predict(self, delta: np.ndarray, process: np.ndarray) -> None:
+        self.filter.predict(delta, process)
+
+
+class _ParticleLoop(_Loop):
     r"""The particle filter as the loop drives it: a proposal about the frame's fix with the
     lost-track hypothesis, then the update by the frame's likelihood."""
 
     def __init__(self, flight: Flight, settings: FilterSettings, search: FixSearch) -> None:
         self.settings = settings
-        self.pf = ParticleFilter.from_gaussian(
+        self.filter = ParticleFilter.from_gaussian(
             flight.start,
             np.eye(2) * flight.start_std**2,
             settings.particles,
@@ -307,21 +324,10 @@ class _ParticleLoop:
         self.proposal = np.eye(2) * settings.proposal_std**2
         self.lost_density = settings.lost_probability / (2 * search.radius) ** 2
 
-    @property
-    def mean(self) -> np.ndarray:
-        return self.pf.mean
-
-    @property
-    def covariance(self) -> np.ndarray:
-        return self.pf.covariance
-
-    def predict(self, delta: np.ndarray, process: np.ndarray) -> None:
-        self.pf.predict(delta, process)
-
     def update(
         self, observation: Observation, frame_likelihood: FrameLikelihood, fix: Any
     ) -> _Update:
-        settings, pf = self.settings, self.pf
+        settings, pf = self.settings, self.filter
         lost = np.zeros(pf.n)
         if settings.proposal_fraction > 0 and np.isfinite(fix.log_likelihood):
             supported = _support(observation, fix.position) >= settings.reacquire_support
@@ -337,7 +343,7 @@ class _ParticleLoop:
         return _Update(resampled, _lost_mass(log_weights, timed.first, lost), timed.seconds)
 
 
-class _GaussianLoop:
+class _GaussianLoop(_Loop):
     r"""The Gaussian-sum filter or the robust Kalman filter as the loop drives it: the
     landmarks' mixtures from one ``params`` call, and for the Gaussian sum the lost-track
     hypothesis, a Gaussian of the search square's spread about the prediction, mixed in when
@@ -363,17 +369,6 @@ class _GaussianLoop:
         self.frame_covariance = (
             np.eye(2) * settings.frame_error**2 if settings.frame_error > 0 else None
         )
-
-    @property
-    def mean(self) -> np.ndarray:
-        return self.filter.mean
-
-    @property
-    def covariance(self) -> np.ndarray:
-        return self.filter.covariance
-
-    def predict(self, delta: np.ndarray, process: np.ndarray) -> None:
-        self.filter.predict(delta, process)
 
     def update(
         self, observation: Observation, frame_likelihood: FrameLikelihood, fix: Any
@@ -451,7 +446,7 @@ def fly_model(
     fixers = frame_fixers(model, estimators)
     likelihood.check_surfaces()
     if filter == "particle":
-        loop: _ParticleLoop | _GaussianLoop = _ParticleLoop(flight, settings, search)
+        loop: _Loop = _ParticleLoop(flight, settings, search)
     else:
         check_params(model)
         loop = _GaussianLoop(filter, model, flight, settings, search)

@@ -184,6 +184,17 @@ def _sged_mixture_like(gmm: Cell) -> Cell:
     )
 
 
+def _scalar_sged_mixture(column: str, why: str) -> Cell:
+    return Cell(
+        column,
+        "sged-mixture",
+        "sged-mixture",
+        {"max_epochs": 200, "patience": 200, "learning_rate": 3e-3},
+        {"components": 6},
+        note=f"not in the paper: 6 MV-SGEDs, {why}",
+    )
+
+
 _SCALAR_K1_GMM = Cell(
     "scalar-k1",
     "gmm",
@@ -199,14 +210,7 @@ _SCALAR_K1 = (
     ensemble_of(_SCALAR_K1_GMM),
     Cell("scalar-k1", "discretized", "discretized", {"max_epochs": 100}, paper_row="discretized"),
     Cell("scalar-k1", "flow", "flow", {"max_epochs": 150}, paper_row="flow"),
-    Cell(
-        "scalar-k1",
-        "sged-mixture",
-        "sged-mixture",
-        {"max_epochs": 200, "patience": 200, "learning_rate": 3e-3},
-        {"components": 6},
-        note="not in the paper: 6 MV-SGEDs, twice the truth's modes",
-    ),
+    _scalar_sged_mixture("scalar-k1", "twice the truth's modes"),
 )
 _SCALAR_K2_GMM = Cell(
     "scalar-k2",
@@ -236,14 +240,7 @@ _SCALAR_K2 = (
         {"coupling": "spline"},
         paper_row="flow",
     ),
-    Cell(
-        "scalar-k2",
-        "sged-mixture",
-        "sged-mixture",
-        {"max_epochs": 200, "patience": 200, "learning_rate": 3e-3},
-        {"components": 6},
-        note="not in the paper: 6 MV-SGEDs, twice the truth's modes",
-    ),
+    _scalar_sged_mixture("scalar-k2", "twice the truth's modes"),
 )
 _SCALAR_K6_GMM = Cell(
     "scalar-k6",
@@ -266,14 +263,7 @@ _SCALAR_K6 = (
         {"coupling": "spline"},
         paper_row="flow",
     ),
-    Cell(
-        "scalar-k6",
-        "sged-mixture",
-        "sged-mixture",
-        {"max_epochs": 200, "patience": 200, "learning_rate": 3e-3},
-        {"components": 6},
-        note="not in the paper: 6 MV-SGEDs, the scalar columns' settings",
-    ),
+    _scalar_sged_mixture("scalar-k6", "the scalar columns' settings"),
 )
 _PARAM_K1_GMM = Cell(
     "param-k1",
