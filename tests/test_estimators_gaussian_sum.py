@@ -216,7 +216,15 @@ def test_bad_input_is_refused_in_one_line():
         landmark_mixtures(_Params(np.full((2, 2), np.nan)), surfaces, points, points)
 
 
-def test_the_shared_error_posterior_is_the_kalman_filter_of_position_and_bias():
+@pytest.mark.parametrize(
+    "make_filter",
+    [
+        lambda m, P: GaussianSumFilter.from_gaussian(m, P, 8),
+        lambda m, P: RobustKalmanFilter(m, P),
+    ],
+    ids=["gsf", "ekf"],
+)
+def test_the_shared_error_update_is_the_kalman_filter_of_position_and_bias(make_filter):
     # The position h and the frame's shared bias b as one 4-D state, measured by y = h + b + v:
     # its Kalman update's marginal of h is what the filters get by measuring u = h + b.
     rng = np.random.default_rng(5)
@@ -225,17 +233,30 @@ def test_the_shared_error_posterior_is_the_kalman_filter_of_position_and_bias():
     joint_mean, joint = np.concatenate([m, np.zeros(2)]), np.zeros((4, 4))
     joint[:2, :2], joint[2:, 2:] = P, Q
     H = np.hstack([np.eye(2), np.eye(2)])
-    u_mean, u_covariance = m, P + Q
     for yk, Rk in zip(y, R, strict=True):
         S = H @ joint @ H.T + Rk
         gain = joint @ H.T @ np.linalg.inv(S)
         joint_mean = joint_mean + gain @ (yk - H @ joint_mean)
         joint = joint - gain @ S @ gain.T
-        u_mean, u_covariance = _kalman(u_mean, u_covariance, yk, Rk)
-    means, covariances = frame_error_posterior(m, P, Q, u_mean[None], u_covariance[None])
-    np.testing.assert_allclose(means[0], joint_mean[:2], rtol=1e-10, atol=1e-12)
-    np.testing.assert_allclose(covariances[0], joint[:2, :2], rtol=1e-10, atol=1e-12)
-    # Without a shared error it is the update itself.
-    means, covariances = frame_error_posterior(m, P, np.zeros((2, 2)), u_mean[None], R[:1])
+    frame = LandmarkMixtures(
+        weight=np.ones((3, 1)),
+        mean=y[:, None],
+        covariance=R[:, None],
+        background=np.zeros(3),
+        volume=(2 * BOUND) ** 2,
+        box_lower=y - BOUND,
+        box_upper=y + BOUND,
+    )
+    belief = make_filter(m, P)
+    belief.update(frame, Q)
+    np.testing.assert_allclose(belief.mean, joint_mean[:2], rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(belief.covariance, joint[:2, :2], rtol=1e-9, atol=1e-12)
+
+
+def test_without_a_shared_error_its_posterior_is_the_update_itself():
+    rng = np.random.default_rng(6)
+    m, P = rng.normal(0, 1, 2), _covariances(rng, 1)[0]
+    u_mean, u_covariance = rng.normal(0, 1, 2), _covariances(rng, 1, 0.3)
+    means, covariances = frame_error_posterior(m, P, np.zeros((2, 2)), u_mean[None], u_covariance)
     np.testing.assert_allclose(means[0], u_mean, rtol=1e-12)
-    np.testing.assert_allclose(covariances[0], R[0], rtol=1e-12)
+    np.testing.assert_allclose(covariances[0], u_covariance[0], rtol=1e-12)

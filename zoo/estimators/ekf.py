@@ -27,6 +27,7 @@ __all__ = ["RobustKalmanFilter"]
 
 import numpy as np
 
+from zoo.estimators.frame_error import frame_error_posterior
 from zoo.estimators.gaussian_sum import moments
 from zoo.estimators.landmark_mixtures import LandmarkMixtures
 
@@ -48,12 +49,32 @@ class RobustKalmanFilter:
         self.mean = self.mean + delta
         self.covariance = self.covariance + covariance
 
-    def update(self, mixtures: LandmarkMixtures) -> np.ndarray:
+    def update(
+        self, mixtures: LandmarkMixtures, frame_covariance: np.ndarray | None = None
+    ) -> np.ndarray:
         r"""Updates the belief with each landmark of a frame in turn.
+
+        Arguments:
+            mixtures: The frame's landmark densities.
+            frame_covariance: The covariance :math:`Q` :math:`(2, 2)` of the error the
+                frame's landmarks share (:mod:`zoo.estimators.frame_error`); None for
+                independent landmarks.
 
         Returns:
             Each landmark's inlier probability :math:`\beta` :math:`(L,)`.
         """
+        if frame_covariance is None:
+            return self._landmarks(mixtures)
+        prior_mean, prior_covariance = self.mean, self.covariance
+        self.covariance = self.covariance + frame_covariance
+        betas = self._landmarks(mixtures)
+        means, covariances = frame_error_posterior(
+            prior_mean, prior_covariance, frame_covariance, self.mean[None], self.covariance[None]
+        )
+        self.mean, self.covariance = means[0], covariances[0]
+        return betas
+
+    def _landmarks(self, mixtures: LandmarkMixtures) -> np.ndarray:
         betas = np.ones(len(mixtures))
         for landmark in range(len(mixtures)):
             weight = mixtures.weight[landmark]

@@ -50,7 +50,6 @@ from zoo.estimators.ekf import RobustKalmanFilter
 from zoo.estimators.fix import FixSearch, frame_fix
 from zoo.estimators.flight import Flight, Observation
 from zoo.estimators.flight_recipe import FlightRecipe, load_flight_recipe
-from zoo.estimators.frame_error import frame_error_posterior
 from zoo.estimators.gaussian_sum import GaussianSumFilter
 from zoo.estimators.landmark_mixtures import check_params, landmark_mixtures
 from zoo.estimators.likelihood import FrameLikelihood, LandmarkLikelihood
@@ -380,7 +379,7 @@ class _GaussianLoop(_Loop):
         seconds = time.perf_counter() - started
         settings = self.settings
         if self.kind == "ekf":
-            self._shared_error(lambda: self.filter.update(mixtures))
+            self.filter.update(mixtures, self.frame_covariance)
             return _Update(False, 0.0, seconds)
         if (
             settings.lost_probability > 0
@@ -388,33 +387,10 @@ class _GaussianLoop(_Loop):
             and _support(observation, fix.position) >= settings.reacquire_support
         ):
             self.filter.add(settings.lost_probability, self.filter.mean, self.lost_covariance)
-        self._shared_error(lambda: self.filter.update(mixtures))
+        self.filter.update(mixtures, self.frame_covariance)
         lost_mass = self.filter.lost_mass
         self.filter.lost[:] = 0.0
         return _Update(False, lost_mass, seconds)
-
-    def _shared_error(self, update: Callable[[], Any]) -> None:
-        # The frame's landmarks measure the position plus the error they share
-        # (zoo.estimators.frame_error): the belief is widened by it before them, and
-        # brought back to the position after.
-        if self.frame_covariance is None:
-            update()
-            return
-        f, Q = self.filter, self.frame_covariance
-        mean, covariance = f.mean, f.covariance
-        if self.kind == "ekf":
-            f.covariance = f.covariance + Q
-            update()
-            means, covariances = frame_error_posterior(
-                mean, covariance, Q, f.mean[None], f.covariance[None]
-            )
-            f.mean, f.covariance = means[0], covariances[0]
-        else:
-            f.covariances = f.covariances + Q
-            update()
-            f.means, f.covariances = frame_error_posterior(
-                mean, covariance, Q, f.means, f.covariances
-            )
 
 
 def fly_model(

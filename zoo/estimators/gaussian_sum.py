@@ -50,6 +50,7 @@ __all__ = ["PRUNE", "GaussianSumFilter", "moments"]
 import numpy as np
 
 from zoo.errors import InputError
+from zoo.estimators.frame_error import frame_error_posterior
 from zoo.estimators.landmark_mixtures import LandmarkMixtures
 
 PRUNE = 1e-4
@@ -166,17 +167,32 @@ class GaussianSumFilter:
         )
         self.lost = np.append(self.lost, 1.0)
 
-    def update(self, mixtures: LandmarkMixtures) -> tuple[float, float]:
+    def update(
+        self, mixtures: LandmarkMixtures, frame_covariance: np.ndarray | None = None
+    ) -> tuple[float, float]:
         r"""Updates the belief with each landmark of a frame in turn, reducing after each.
+
+        Arguments:
+            mixtures: The frame's landmark densities.
+            frame_covariance: The covariance :math:`Q` :math:`(2, 2)` of the error the
+                frame's landmarks share (:mod:`zoo.estimators.frame_error`); None for
+                independent landmarks.
 
         Returns:
             The frame's log marginal likelihood and the sum of the reductions' bounds on
             their Kullback-Leibler error (:meth:`reduce`).
         """
+        if frame_covariance is not None:
+            prior_mean, prior_covariance = self.mean, self.covariance
+            self.covariances = self.covariances + frame_covariance
         log_likelihood, cost = 0.0, 0.0
         for landmark in range(len(mixtures)):
             log_likelihood += self._landmark(mixtures, landmark)
             cost += self.reduce()
+        if frame_covariance is not None:
+            self.means, self.covariances = frame_error_posterior(
+                prior_mean, prior_covariance, frame_covariance, self.means, self.covariances
+            )
         return log_likelihood, cost
 
     def _landmark(self, mixtures: LandmarkMixtures, landmark: int) -> float:
