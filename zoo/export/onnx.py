@@ -14,6 +14,7 @@ import torch
 from torch import Tensor
 
 from zoo.export.rewrite import expand_two_sided_broadcasts
+from zoo.export.sigmoid import exact_sigmoids
 from zoo.export.wrappers import GraphSpec
 
 OPSET = 18
@@ -41,7 +42,8 @@ def export_graph(
     r"""Exports a graph to ``path``, one file with its weights inside, and checks it.
 
     The graph is rewritten by :func:`~zoo.export.rewrite.expand_two_sided_broadcasts`, which
-    changes no value.
+    changes no value, and by :func:`~zoo.export.sigmoid.exact_sigmoids`, which takes
+    onnxruntime's sigmoids to float32 accuracy.
 
     Arguments:
         spec: The graph: its wrapper and its inputs' and outputs' names and shapes.
@@ -72,6 +74,7 @@ def export_graph(
             verbose=False,
         )
     model, _ = expand_two_sided_broadcasts(program.model_proto)
+    model, _ = exact_sigmoids(model)
     onnx.helper.set_model_props(model, dict(metadata))
     model.doc_string = f"aleatoric-zoo {spec.name} graph"
     onnx.checker.check_model(model, full_check=True)
