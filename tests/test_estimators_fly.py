@@ -53,6 +53,12 @@ def models(tmp_path_factory):
     return folders
 
 
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    r"""The export of every case of :mod:`export_cases`, for the models of other data."""
+    return exports(tmp_path_factory)[1]
+
+
 def _fly(models, out, *extra):
     arguments = ["fly", str(TINY), "--out", str(out), "--particles", "200"]
     for folder in models.values():
@@ -90,7 +96,7 @@ def test_fly_writes_results_and_figures(models, tmp_path, capsys):
 
 
 def test_the_gtsam_estimator_fixes_every_frame_beside_the_grid_fix(
-    models, tmp_path, tmp_path_factory, capsys
+    models, exported, tmp_path, capsys
 ):
     pytest.importorskip("gtsam", reason="the gtsam extra is not installed")
     assert _fly(models, tmp_path / "out", "--estimator", "gtsam") == 0
@@ -104,7 +110,6 @@ def test_the_gtsam_estimator_fixes_every_frame_beside_the_grid_fix(
     fixed = results["models"]["fixed-gaussian.fly-surfaces"]["other_fixes"]["gtsam"]
     assert fixed["from_grid_fix"]["p90"] < 2 / 512
     # A family without Gaussian params cannot give GTSAM factors; the flight says so first.
-    _, exported = exports(tmp_path_factory)
     flight = Flight.from_recipe(load_flight_recipe(TINY))
     flow = DensityModel.load(exported["flow"].folder)
     with pytest.raises(InputError, match="the flow family has no params graph of Gaussians"):
@@ -169,7 +174,7 @@ def _one_line_error(capsys):
 
 
 def test_bad_input_gets_one_line_exit_2_and_keeps_earlier_results(
-    models, tmp_path, tmp_path_factory, capsys
+    models, exported, tmp_path, capsys
 ):
     out = tmp_path / "out"
     out.mkdir()
@@ -187,7 +192,6 @@ def test_bad_input_gets_one_line_exit_2_and_keeps_earlier_results(
     assert "does not match the sha256" in _one_line_error(capsys)
 
     # Models of other data: 8 x 8 image conditions, and K = 1 residuals.
-    _, exported = exports(tmp_path_factory)
     assert _fly({"image": exported["gmm-image"].folder}, out) == 2
     assert "takes 8×8 conditions, but landmark matches are surfaces re-centred on their peaks" in (
         _one_line_error(capsys)
