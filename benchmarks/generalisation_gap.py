@@ -11,6 +11,9 @@ Rows where a bounded model gives -inf are left out, as in `zoo eval`. Prints a t
 benchmarks/results/generalisation_gap.json.
 
     python benchmarks/generalisation_gap.py [--datasets scalar-k1 scalar-k2] [--families gmm flow]
+
+A family's runs are the folders <family>.<dataset>.seed<k> under --runs; a table's other rows
+(gmm-500) are linked there under their own name.
 """
 
 import argparse
@@ -94,19 +97,21 @@ def main() -> None:
             folders = [run_folder(args.runs, family, dataset, seed) for seed in args.seeds]
             folders = [folder for folder in folders if (folder / MODEL).is_file()]
             if folders:
-                results.append(gaps(folders, args.rows))
+                # The name the runs are linked under: a family, or a row of the tables
+                # (gmm-500), whose config's family is the same.
+                results.append({"name": family, **gaps(folders, args.rows)})
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps({"results": results}, indent=2))
 
     table = Table(title="gap to the truth (nats): training rows, test rows, ensembles of seeds")
-    columns = ("dataset", "family", "seeds", "train gap", "test gap", "test gap of 1 .. M",
+    columns = ("dataset", "runs", "seeds", "train gap", "test gap", "test gap of 1 .. M",
                "M seeds below the first")  # fmt: skip
     for column in columns:
         table.add_column(column)
     for row in results:
         table.add_row(
             row["dataset"],
-            row["family"],
+            row["name"],
             " ".join(row["seeds"]),
             f"{row['train']['gap']:.4f} ± {row['train']['gap_se']:.4f}",
             f"{row['test']['gap']:.4f} ± {row['test']['gap_se']:.4f}",

@@ -250,11 +250,21 @@ _SCALAR_K6_GMM = Cell(
     {"components": 16},
     paper_row="gmm",
 )
+# The scalar-k6 gmm underfits (0.228 from the truth on training rows at 200 epochs, its test
+# gap 0.293) and its flow overfits (0.048 against 0.372): one attempt at each, beside them.
+_SCALAR_K6_GMM_LONG = dataclasses.replace(
+    _SCALAR_K6_GMM,
+    name="gmm-500",
+    training={**_SCALAR_K6_GMM.training, "max_epochs": 500, "patience": 500},
+    paper_row=None,
+    note="the gmm's schedule stretched to 500 epochs, against its underfit",
+)
 _SCALAR_K6 = (
     Cell("scalar-k6", "fixed-gaussian", "fixed-gaussian"),
     Cell("scalar-k6", "gaussian", "gaussian", {"max_epochs": 200}, paper_row="gaussian"),
     _SCALAR_K6_GMM,
     ensemble_of(_SCALAR_K6_GMM),
+    _SCALAR_K6_GMM_LONG,
     Cell(
         "scalar-k6",
         "flow",
@@ -262,6 +272,14 @@ _SCALAR_K6 = (
         {"max_epochs": 100, "learning_rate": 3e-3},
         {"coupling": "spline"},
         paper_row="flow",
+    ),
+    Cell(
+        "scalar-k6",
+        "flow-small",
+        "flow",
+        {"max_epochs": 100, "learning_rate": 3e-3, "weight_decay": 1e-2},
+        {"coupling": "spline", "width": 64, "hidden": 64},
+        note="the flow at half its widths and 100 times its weight decay, against its overfit",
     ),
     _scalar_sged_mixture("scalar-k6", "the scalar columns' settings"),
 )
