@@ -125,6 +125,18 @@ def test_flow_frame_samples_and_image_frame_uses_the_image(exported):
     assert results["targets"][1]["met"] is None
 
 
+def test_a_bench_without_frames_times_the_graphs_alone(exported):
+    results = bench(
+        exported["flow"].folder, seconds=0.01, torch_eager=False, memory=False, frames=False
+    )
+    assert results["trn_frame"] == []
+    assert {"log_prob", "sample"} <= {row["graph"] for row in results["graphs"]}
+    frame = results["targets"][3]
+    assert frame["target"] == "TRN frame, sample (ms)"
+    assert frame["value"] is None and frame["met"] is None
+    assert "TRN frame, sample (ms): — (≤ 20: n/a)" in _text(results)
+
+
 def test_torch_column_is_skipped_without_the_run(exported, tmp_path):
     folder = tmp_path / "moved"
     shutil.copytree(exported["discretized"].folder, folder)

@@ -275,6 +275,7 @@ def bench(
     torch_eager: bool = True,
     seconds: float = 0.5,
     memory: bool = True,
+    frames: bool = True,
 ) -> dict[str, Any]:
     r"""Times every graph of an export folder with onnxruntime and, where it can, torch eager.
 
@@ -286,6 +287,8 @@ def bench(
             alternate with the other engine's (at least 3 calls a round).
         memory: Whether to measure the loaded model's resident memory, in a fresh process
             (:func:`loaded_memory`).
+        frames: Whether to time a TRN frame's operation (:data:`FRAME_SURFACES` surfaces),
+            the bench's longest step for flows.
 
     Returns:
         The results: ``graphs`` (latency at batch 1, throughput at batch 1,024, each for the
@@ -303,7 +306,7 @@ def bench(
         model.out_of_range_policy = "ignore"
     network, torch_note = _torch_model(model.manifest) if torch_eager else (None, "not asked for")
     with _torch_threads(threads) if network is not None else contextlib.nullcontext():
-        graphs, frames = _measure(model, network, seconds, conditions)
+        graphs, trn_frame = _measure(model, network, seconds, conditions, frames)
     results = {
         "format": BENCH_FORMAT,
         "export": str(Path(export)),
@@ -322,7 +325,7 @@ def bench(
         else "random conditions, range check off",
         "graphs": graphs,
         "floor": _floor(threads, seconds),
-        "trn_frame": frames,
+        "trn_frame": trn_frame,
         "range_check": _range_check(model, seconds),
         "memory": loaded_memory(model.folder, repeats=1) if memory else None,
     }
@@ -331,9 +334,13 @@ def bench(
 
 
 def _measure(
-    model: DensityModel, network: Any, seconds: float, conditions: np.ndarray | None
+    model: DensityModel,
+    network: Any,
+    seconds: float,
+    conditions: np.ndarray | None,
+    frames: bool,
 ) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
-    r"""The graphs' rows and the TRN frames of :func:`bench`."""
+    r"""The graphs' rows and, with ``frames``, the TRN frames of :func:`bench`."""
     rng = np.random.default_rng(2025)
     graphs = []
     for graph in GRAPHS:
@@ -362,17 +369,19 @@ def _measure(
                     "torch_rows_per_s": _rate_of(batch, theirs),
                 }
         graphs.append(row)
+    if not frames:
+        return graphs, []
 
     x = _inputs(model, FRAME_SURFACES, rng, conditions)[0]
     grid = _surface_grid(model, rng)
-    frames = []
+    timed = []
     cases = [("grid_log_prob", grid, 1)]
     if model.family == "flow":
         cases.append(("sample", grid, FRAME_SAMPLES))
     for graph, eps, n in cases:
         runtime, _, eager = _calls(graph, model, network, x, eps, n)
         ours, theirs = _interleaved([runtime, eager], 2 * seconds, warmup=2)
-        frames.append(
+        timed.append(
             {
                 "operation": graph,
                 "surfaces": FRAME_SURFACES,
@@ -381,7 +390,7 @@ def _measure(
                 "torch_ms": float(np.median(theirs) * 1e3) if theirs is not None else None,
             }
         )
-    return graphs, frames
+    return graphs, timed
 
 
 def _rate_of(batch: int, times: np.ndarray | None) -> float | None:
@@ -600,15 +609,15 @@ def _targets(results: dict[str, Any]) -> list[dict[str, Any]]:
     )
     # The flow's frame is its sampling; the others' the log density at every pixel.
     operation = "sample" if results["family"] == "flow" else "grid_log_prob"
-    frame = next(f for f in results["trn_frame"] if f["operation"] == operation)
-    value = frame["onnxruntime_ms"]
+    frame = next((f for f in results["trn_frame"] if f["operation"] == operation), None)
+    value = None if frame is None else frame["onnxruntime_ms"]
     targets.append(
         {
             "target": f"TRN frame, {operation} (ms)",
             "value": value,
             "limit": TARGETS["trn_frame_ms"],
             "comparison": "<=",
-            "met": value <= TARGETS["trn_frame_ms"],
+            "met": value <= TARGETS["trn_frame_ms"] if value is not None else None,
         }
     )
     return targets

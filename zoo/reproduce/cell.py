@@ -45,8 +45,8 @@ class CellTask:
         training: The cell's training settings, with ``--quick``'s applied.
         evaluation: Options of :func:`zoo.training.evaluate.evaluate_run`.
         bench_seconds: Time per engine that :func:`zoo.export.bench.bench` spends on each graph.
-        bench_torch: Whether the bench times torch eager beside onnxruntime.
-        bench_memory: Whether the bench measures the loaded model's memory.
+        bench_full: Whether the bench also times torch eager and a TRN frame and measures the
+            loaded model's memory (all but ``--quick``, which times onnxruntime's graphs only).
     """
 
     cell: Cell
@@ -57,8 +57,7 @@ class CellTask:
     training: dict[str, Any]
     evaluation: dict[str, Any]
     bench_seconds: float
-    bench_torch: bool
-    bench_memory: bool
+    bench_full: bool
 
     def settings(self) -> dict[str, Any]:
         r"""What a finished cell's record must repeat for the cell to count as done."""
@@ -230,9 +229,10 @@ def _evaluate(task: CellTask, steps: dict[str, float]) -> dict[str, Any]:
         export / "bench.json",
         bench(
             export,
-            torch_eager=task.bench_torch,
+            torch_eager=task.bench_full,
             seconds=task.bench_seconds,
-            memory=task.bench_memory,
+            memory=task.bench_full,
+            frames=task.bench_full,
         ),
     )
     steps["bench"] = time.perf_counter() - start

@@ -33,8 +33,8 @@ RECIPES = Path(__file__).resolve().parent.parent.parent / "datasets"
 QUICK_SPLITS = {"train": 2000, "val": 500, "test": 500}
 r"""The splits of ``--quick``'s datasets: enough rows to run every step, not to learn."""
 
-# --quick: two epochs, metrics on few rows and samples, a bench of onnxruntime alone and
-# without the loaded model's memory.
+# --quick: two epochs, metrics on few rows and samples, a bench of onnxruntime's graphs alone
+# (no torch, TRN frame or loaded model's memory).
 _QUICK_TRAINING = {"max_epochs": 2, "patience": 2}
 _QUICK_SEEDS = 2
 r"""The members of each ensemble under ``--quick``: two test the ensemble's path as five do."""
@@ -285,8 +285,7 @@ def _task(
         training=training,
         evaluation=evaluation,
         bench_seconds=_BENCH_SECONDS[quick],
-        bench_torch=not quick,
-        bench_memory=not quick,
+        bench_full=not quick,
     )
 
 
