@@ -67,3 +67,25 @@ def test_gmm_residual_sets_stay_accurate_in_float32_far_from_the_mixture():
     exact = model.log_prob(x.repeat_interleave(5, 0), eps.reshape(15, 6)).reshape(3, 5)
     single = model.float().set_log_prob(x.float(), eps.float()).double()
     torch.testing.assert_close(single, exact, rtol=1e-4, atol=0)
+
+
+def test_gmm_residual_sets_stay_accurate_in_float32_beside_a_narrow_far_gaussian():
+    # At K = 2 the sets are scored by monomials: around a Gaussian of deviation 1e-3 eight
+    # standard units from the origin their terms reach 1e8 and cancel to about 10, which in
+    # float32 left an error of 4 nats; the family takes that product in float64, and errs as
+    # its whitened log_prob does, from the float32 rounding of the residuals and means.
+    model = _perturbed("gmm", 2, seed=4)
+    with torch.no_grad():
+        model.head.weight.zero_()
+        bias = torch.tensor([8.0, -6.0, 0.5, -13.0, -13.0] * model.components)
+        model.head.bias[: bias.numel()] = bias
+    z = torch.tensor([8.0, -6.0], dtype=torch.float64) + 3e-3 * torch.randn(3, 5, 2).double()
+    eps = model.unstandardise(z)
+    x = torch.randn(3, 3, dtype=torch.float64)
+    exact = model.log_prob(x.repeat_interleave(5, 0), eps.reshape(15, 2)).reshape(3, 5)
+    model.float()
+    single = model.set_log_prob(x.float(), eps.float()).double()
+    rows = model.log_prob(x.float().repeat_interleave(5, 0), eps.float().reshape(15, 2))
+    whitened_error = (rows.double().reshape(3, 5) - exact).abs().max()
+    assert exact.abs().max() > 1.0 and whitened_error < 1e-2
+    assert (single - exact).abs().max() <= 2 * whitened_error

@@ -42,7 +42,11 @@ class LDLMixture(BackgroundMixture):
     def encoded_set_log_prob(self, h: Tensor, eps: Tensor) -> Tensor:
         r"""Each Gaussian's log density is linear in the monomials of the standardised
         residual (:func:`~zoo.models.ldl.ldl_quadratic`), so a condition's :math:`G` residuals
-        under its :math:`N` Gaussians are one matrix product :math:`(G, F) \times (F, N)`.
+        under its :math:`N` Gaussians are one matrix product :math:`(G, F) \times (F, N)`. It
+        is taken in float64: near a narrow Gaussian far from the origin of the standard units
+        the terms cancel, and a 5-epoch gmm on ``trn-tiny`` was 1 nat off at a log density of
+        -130 in float32 (onnxruntime and torch alike, by their order of summation). In float64
+        a TRN frame (50 surfaces of 1,024 residuals) costs 2% more.
 
         Beyond :data:`MONOMIAL_MAX_K` the residual is whitened per Gaussian instead: the
         monomials' terms cancel, and their float32 error grows with their number (at
@@ -53,10 +57,12 @@ class LDLMixture(BackgroundMixture):
             return self._log_density(*parameters, eps)
         log_weight, mean, lower_raw, log_d = self.encoded_mixture(h)
         N = mean.shape[-2]
-        coefficients = -0.5 * ldl_quadratic(mean, lower_raw, log_d)
+        double = (t.double() for t in (mean, lower_raw, log_d))
+        coefficients = -0.5 * ldl_quadratic(*double)
         bias = log_weight[:, :N] - 0.5 * (log_d.sum(-1) + self.K * LOG_TWO_PI)
-        features = quadratic_features(self.standardise(eps))
-        terms = features @ coefficients.mT + (bias + self.log_jacobian()).unsqueeze(1)
+        features = quadratic_features(self.standardise(eps).double())
+        quadratic = (features @ coefficients.mT).to(h.dtype)
+        terms = quadratic + (bias + self.log_jacobian()).unsqueeze(1)
         return self._mix(terms, log_weight.unsqueeze(1), eps)
 
     def _log_density(
