@@ -133,6 +133,11 @@ def _met(target: dict) -> str:
     return {True: "yes", False: "NO", None: "n/a"}[target["met"]]
 
 
+def _target(timings: dict, name: str) -> dict:
+    r"""The bench's target whose description starts with ``name``."""
+    return next(t for t in timings["targets"] if t["target"].startswith(name))
+
+
 def summary_table(results: list[dict]) -> Table:
     table = Table(title="Every family, 1 thread: onnxruntime (ORT) against torch eager")
     columns = (
@@ -156,7 +161,9 @@ def summary_table(results: list[dict]) -> Table:
         one, many = log_prob["batch1"], log_prob["batch1024"]
         frame_operation = "sample" if row["family"] == "flow" else "grid_log_prob"
         frame = next(f for f in timings["trn_frame"] if f["operation"] == frame_operation)
-        latency, speedup, trn = timings["targets"]
+        latency = _target(timings, "batch-1 log_prob median")
+        speedup = _target(timings, "batch-1 speed-up")
+        trn = _target(timings, "TRN frame")
         torch_one = one["torch"]
         table.add_row(
             row["dataset"],
@@ -219,7 +226,7 @@ def markdown(results: list[dict]) -> list[str]:
         one, many = timings["graphs"][0]["batch1"], timings["graphs"][0]["batch1024"]
         operation = "sample" if row["family"] == "flow" else "grid_log_prob"
         frame = next(f for f in timings["trn_frame"] if f["operation"] == operation)
-        worst = timings["targets"][1]["value"]
+        worst = _target(timings, "batch-1 speed-up")["value"]
         torch_one = one["torch"] or {"median_us": float("nan"), "p90_us": float("nan")}
         lines.append(
             f"| {row['dataset']} | {row['family']} "
