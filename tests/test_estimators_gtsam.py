@@ -102,7 +102,9 @@ def test_gaussian_factors_fix_at_the_precision_weighted_mean(built):
 @pytest.mark.parametrize("case", ["fixed-gaussian", "gmm"])
 def test_the_fix_minimises_the_factors_cost(built, case):
     # Outliers a few pixels off; for one Gaussian and a background the factors' cost is the
-    # grid fix's negative log likelihood, so the two fixes agree to the fine grid's step.
+    # grid fix's negative log likelihood. The grid scores it in float32, whose rounding of its
+    # 20 landmarks' log densities (about 1e-6 nats) is all it changes by within 1e-4 px of the
+    # peak: the two fixes agree to a few times that, and to that rounding in log likelihood.
     model, conditions, positions, matches, _ = landmark_frame(built, case, landmarks=20, seed=2)
     matches = matches.copy()
     matches[:3] += [[2.5, -1.0], [-2.0, 2.0], [1.5, 2.5]]
@@ -110,7 +112,8 @@ def test_the_fix_minimises_the_factors_cost(built, case):
     if case == "fixed-gaussian":
         frame = LandmarkLikelihood(model).frame(conditions, positions, matches)
         grid = frame_fix(frame, TRUTH, FixSearch(radius=4.0, step=0.5, refinements=8))
-        np.testing.assert_allclose(fix.position, grid.position, atol=1e-4)
+        np.testing.assert_allclose(fix.position, grid.position, atol=5e-4)
+        assert frame(fix.position[None])[0] >= grid.log_likelihood - 1e-5
         return
     # The max-mixture's mode is not the mixture's. Its cost is a sum of piecewise quadratics,
     # with local minima where components take over: Levenberg-Marquardt ends in one of them.
