@@ -1,16 +1,16 @@
 """What the exact sigmoids of `zoo.export.sigmoid` cost at batch 1: a run exported twice, with
 onnxruntime's own `Sigmoid` and with the rewrite to 1 / (1 + exp(-x)), and each graph's bare
-`InferenceSession.run` timed in alternating rounds, one thread. Prints a table and writes
-benchmarks/results/sigmoid_cost.json with the machine.
+`InferenceSession.run` timed in the bench's alternating rounds, one thread. Prints a table and
+writes benchmarks/results/sigmoid_cost.json with the machine.
 
     python benchmarks/sigmoid_cost.py benchmarks/runs/export-bench/runs/gmm.quickstart
 """
 
 import argparse
+import functools
 import json
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
@@ -21,8 +21,7 @@ from rich.table import Table
 import zoo.export.onnx
 from zoo.core.machine import describe_machine
 from zoo.export import export_run
-
-ROUNDS = 5
+from zoo.export.bench import _interleaved
 
 
 def exported(run: Path, folder: Path, exact: bool) -> Path:
@@ -36,8 +35,9 @@ def exported(run: Path, folder: Path, exact: bool) -> Path:
         zoo.export.onnx.exact_sigmoids = rewrite
 
 
-def bare_times(paths: dict[str, Path], calls: int) -> dict[str, float]:
-    r"""The median µs of each graph's bare batch-1 run, the graphs alternating by rounds."""
+def bare_times(paths: dict[str, Path], seconds: float) -> dict[str, float]:
+    r"""The median µs of each graph's bare batch-1 run, timed in the bench's alternating
+    rounds (:func:`zoo.export.bench._interleaved`)."""
     options = ort.SessionOptions()
     options.intra_op_num_threads = options.inter_op_num_threads = 1
     sessions = {
@@ -49,23 +49,16 @@ def bare_times(paths: dict[str, Path], calls: int) -> dict[str, float]:
         i.name: np.zeros([1 if isinstance(d, str) else d for d in i.shape], np.float32)
         for i in first.get_inputs()
     }
-    times: dict[str, list[int]] = {name: [] for name in sessions}
-    for _ in range(ROUNDS):
-        for name, session in sessions.items():
-            for _ in range(20):
-                session.run(None, feed)
-            for _ in range(calls):
-                start = time.perf_counter_ns()
-                session.run(None, feed)
-                times[name].append(time.perf_counter_ns() - start)
-    return {name: float(np.median(t)) / 1e3 for name, t in times.items()}
+    calls = [functools.partial(session.run, None, feed) for session in sessions.values()]
+    times = _interleaved(calls, seconds, warmup=20)
+    return {name: float(np.median(t)) * 1e6 for name, t in zip(sessions, times, strict=True)}
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("runs", nargs="+", type=Path, help="trained run folders")
     parser.add_argument("--graphs", nargs="+", default=["log_prob", "params"])
-    parser.add_argument("--calls", type=int, default=2000, help="timed calls a round")
+    parser.add_argument("--seconds", type=float, default=1.0, help="per graph and export")
     parser.add_argument("--json", type=Path, default=Path("benchmarks/results/sigmoid_cost.json"))
     args = parser.parse_args()
     rows = []
@@ -79,7 +72,7 @@ def main() -> None:
                 if not (folders["exact"] / f"{graph}.onnx").exists():
                     continue
                 paths = {kind: folder / f"{graph}.onnx" for kind, folder in folders.items()}
-                median = bare_times(paths, args.calls)
+                median = bare_times(paths, args.seconds)
                 rows.append({"run": run.name, "graph": graph, "median_us": median})
     table = Table(title="Bare batch-1 run, one thread: onnxruntime's Sigmoid against the exact")
     for column in ("run", "graph", "Sigmoid µs", "1 / (1 + exp(-x)) µs", "cost"):
