@@ -73,7 +73,8 @@ def test_fly_writes_results_and_figures(models, tmp_path, capsys):
     # Both were trained on surfaces of the default ±4 px offsets; the search radius is 16.
     warned = [line for line in captured.err.splitlines() if line.startswith("warning: ")]
     assert len(warned) == 2 and all("within ±4 px" in line for line in warned)
-    assert all("search radius is 16 px" in line for line in warned)
+    assert all("short of the 16 px search radius" in line for line in warned)
+    assert all("the learned ±4 px models lose track" in line for line in warned)
     results = json.loads((tmp_path / "out" / "flight.json").read_text())
     recipe = load_flight_recipe(TINY)
     assert results["frames"] == recipe.frames and len(results["models"]) == 2

@@ -102,3 +102,23 @@ def test_every_shipped_model_loads_by_name_without_torch_and_gives_its_test_data
     lines = result.stdout.splitlines()
     assert [line.split()[0] for line in lines[:-1]] == names
     assert lines[-1] == "torch: False"
+
+
+def test_a_shipped_trn_model_trained_short_of_the_search_radius_says_so(index):
+    from zoo.registry.catalogue import registry_catalogue, registry_table
+
+    short = []
+    for name, versions in index["models"].items():
+        for version, entry in versions.items():
+            manifest = json.loads((SHIPPED / name / version / "manifest.json").read_text())
+            geometry = manifest["dataset"].get("geometry") or {}
+            card = entry["card"]
+            assert card["max_offset"] == geometry.get("max_offset"), name
+            if geometry and geometry["max_offset"] < geometry["search_range"] / 2:
+                assert "the learned ±4 px models lose track" in card["caveat"], name
+                short.append(name)
+            else:
+                assert card["caveat"] is None, name
+    assert "gmm.trn-synthetic" in short and "gmm.trn-loop" not in short
+    table = registry_table(*registry_catalogue(str(SHIPPED)))
+    assert "offsets ±4 px: trained on true offsets within ±4 px" in table.caption

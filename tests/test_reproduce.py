@@ -50,6 +50,7 @@ def test_quick_writes_the_table_beside_the_paper_cards_and_exports(quick):
     assert result.json.parent == root / "results" and table["quick"] is True
     rows = table["columns"]["param-k1"]["rows"]
     assert [row["name"] for row in rows] == ROWS
+    assert table["columns"]["param-k1"]["dataset"] == "param-k1-quick@2.0.0"
     gmm = rows[1]
     assert gmm["paper"] == {
         "row": "gmm",
@@ -168,7 +169,7 @@ def test_a_root_holding_another_recipe_under_the_same_name_is_refused(tmp_path):
 
 def test_the_tables_ensembles_are_five_seeds_of_their_gmm_rows():
     columns = [("table1", column) for column in TABLES["table1"].columns]
-    for table, column in [*columns, ("table2", "trn-synthetic")]:
+    for table, column in [*columns, ("table2", "trn-synthetic"), ("table2", "trn-loop")]:
         cells = {cell.name: cell for cell in select_cells(TABLES[table], [column], None)}
         gmm, ensemble = cells["gmm"], cells["gmm-ensemble"]
         assert (ensemble.family, ensemble.member_family, ensemble.seeds) == ("ensemble", "gmm", 5)
@@ -230,13 +231,17 @@ def test_a_table_keeps_the_cells_its_root_holds_no_record_of(tmp_path):
         "command": "zoo reproduce table2",
         "machine": {"cpu": "the earlier CPU"},
         "columns": {
-            "trn-synthetic": {"rows": [{"name": "gmm", "nll": 1.0}]},
-            "trn-loop": {"rows": [{"name": "flow", "nll": 2.0}, {"name": "gmm", "nll": 3.0}]},
+            "trn-synthetic": {"rows": [{"name": "gmm", "nll": 1.0}], "dataset": "trn-synthetic@1"},
+            "trn-loop": {
+                "rows": [{"name": "flow", "nll": 2.0}, {"name": "gmm", "nll": 3.0}],
+                "dataset": "trn-loop@2",
+            },
         },
     }
     path = tmp_path / "table2.json"
     path.write_text(json.dumps(earlier))
-    result = {"columns": {"trn-loop": {"rows": [{"name": "gmm", "nll": 4.0}], "extra": 1}}}
+    now = {"rows": [{"name": "gmm", "nll": 4.0}], "extra": 1, "dataset": "trn-loop@2"}
+    result = {"columns": {"trn-loop": now}}
     _keep_earlier_cells(result, path, table)
     # In the table's column order; a column of no record here is kept whole, with its writer.
     assert list(result["columns"]) == ["trn-synthetic", "trn-loop"]
@@ -250,9 +255,13 @@ def test_a_table_keeps_the_cells_its_root_holds_no_record_of(tmp_path):
     assert "written_by" not in loop["rows"][0]
     assert loop["rows"][1]["written_by"]["command"] == "zoo reproduce table2"
     assert [_name(row) for row in loop["rows"]] == ["gmm", "flow †"]
+    # Rows scored on another version of the column's dataset are not this column's rows.
+    result = {"columns": {"trn-loop": {"rows": [{"name": "gmm"}], "dataset": "trn-loop@3"}}}
+    _keep_earlier_cells(result, path, table)
+    assert [row["name"] for row in result["columns"]["trn-loop"]["rows"]] == ["gmm"]
     # A quick table, or none, keeps nothing.
     path.write_text(json.dumps({**earlier, "quick": True}))
-    result = {"columns": {"trn-loop": {"rows": [{"name": "gmm"}]}}}
+    result = {"columns": {"trn-loop": {"rows": [{"name": "gmm"}], "dataset": "trn-loop@2"}}}
     _keep_earlier_cells(result, path, table)
     assert list(result["columns"]) == ["trn-loop"]
     assert len(result["columns"]["trn-loop"]["rows"]) == 1

@@ -28,6 +28,16 @@ def test_defaults_and_geometry():
     small = parse_recipe({**VALID, "simulator": {"template_size": 16, "window_size": 32}})
     assert small.bounds[1] == (12.5, 12.5)
     assert parse_recipe({**VALID, "simulator": {"cloud": 0.5}}).hash != recipe.hash
+    # A crop sets the condition's side alone: the bounds still hold every residual.
+    loop = {"max_offset": 16.0}
+    whole = parse_recipe({**VALID, "simulator": loop})
+    cropped = parse_recipe({**VALID, "simulator": {**loop, "crop": 41}})
+    assert cropped.bounds == whole.bounds == ((-32.5, -32.5), (32.5, 32.5))
+    config = TRNConfig.from_mapping(cropped.options)
+    assert (
+        config.condition_size == 41 and TRNConfig.from_mapping(whole.options).condition_size == 65
+    )
+    assert TRNConfig.from_mapping(config.to_mapping()) == config and cropped.hash != whole.hash
 
 
 @pytest.mark.parametrize(
@@ -48,6 +58,10 @@ def test_defaults_and_geometry():
         ({"bounds": [[-16.5, 16.5], [-12.5, 12.5]]}, "[-B, B] in both dimensions"),
         ({"bounds": [-10.5, 16.5]}, "[-B, B] in both dimensions"),
         ({"simulator": {"image": "absent.png"}}, "cannot read terrain image"),
+        ({"simulator": {"crop": 40}}, "crop must be an odd number of pixels of at least 3"),
+        ({"simulator": {"crop": 1}}, "crop must be an odd number of pixels of at least 3"),
+        ({"simulator": {"crop": "41"}}, "crop must be an odd number of pixels of at least 3"),
+        ({"simulator": {"crop": True}}, "crop must be an odd number of pixels of at least 3"),
     ],
 )
 def test_bad_fields_are_refused(change, message, tmp_path):

@@ -226,7 +226,7 @@ class Flight:
             raise ValueError(f"predicted must be two finite numbers, got {predicted!r}")
         config, camera = self.config, self.recipe.camera
         if condition_size is not None and condition_size != config.condition_size:
-            config = dataclasses.replace(config, bound=condition_size / 2)
+            config = dataclasses.replace(config, crop=condition_size)
         T, W, P = config.template_size, config.window_size, config.patch_size
         rng = self.frame_rng(frame)
         truth = self.truth[frame]

@@ -63,6 +63,7 @@ from zoo.estimators.navigation import (
 )
 from zoo.estimators.particle_filter import ParticleFilter
 from zoo.runtime import DensityModel
+from zoo.trn import training_offsets_caveat
 
 FLIGHT_FORMAT = "aleatoric-zoo/flight/2"
 
@@ -612,28 +613,16 @@ def _load_models(
     return models
 
 
-def training_offset(model: DensityModel) -> float | None:
-    r"""The largest true offset from the window centre, per axis in pixels, of the surfaces a
-    model was trained on, from its export's manifest; ``None`` where it records none (an
-    export of a dataset that is not of TRN surfaces, or from before it was recorded)."""
-    geometry = model.manifest.get("dataset", {}).get("geometry") or {}
-    offset = geometry.get("max_offset")
-    return float(offset) if offset is not None else None
-
-
 def offset_warnings(models: dict[str, DensityModel], radius: float) -> list[str]:
     r"""A line per model whose training offsets fall short of the flight's search radius: in
     the loop its windows may be placed that far from the truth, where the model has seen no
     surface."""
     lines = []
     for name, model in models.items():
-        offset = training_offset(model)
-        if offset is not None and offset < radius:
-            lines.append(
-                f"{name} was trained on true offsets within ±{offset:g} px of the window "
-                f"centre, but the flight's search radius is {radius:g} px: where the filter "
-                "drifts beyond its training offsets, its density is an extrapolation"
-            )
+        geometry = model.manifest.get("dataset", {}).get("geometry") or {}
+        caveat = training_offsets_caveat(geometry, radius)
+        if caveat is not None:
+            lines.append(f"{name} was {caveat}")
     return lines
 
 

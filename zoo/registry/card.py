@@ -24,6 +24,7 @@ from zoo.core.files import partial_path
 from zoo.core.run_folder import LOG, METRICS, MODEL, load_config, training_finished
 from zoo.errors import InputError
 from zoo.runtime.model import MANIFEST, check_manifest
+from zoo.trn import training_offsets_caveat
 
 README = "README.md"
 r"""The card's name in an export folder, which makes the folder a model repository."""
@@ -278,6 +279,9 @@ def model_card(run: Path, export: Path | None = None) -> str:
         "(one seed). The calibration and the marginal Hellinger distance take each row's bin "
         "probabilities from the model's own samples.",
     ]
+    caveat = training_offsets_caveat((manifest or {}).get("dataset", {}).get("geometry") or {})
+    if caveat is not None:
+        lines += ["", f"In the loop: {caveat} (`benchmarks/flight.py --suite stress`)."]
     if manifest is not None:
         lines += ["", "## Export", "", f"ONNX opset {manifest['opset']}, `zoo.runtime`:", ""]
         lines += ["| graph | sha256 | parity |", "| --- | --- | --- |"]

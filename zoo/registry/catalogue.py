@@ -21,6 +21,7 @@ from typing import Any
 
 from zoo.errors import InputError
 from zoo.runtime.model import MANIFEST, check_manifest
+from zoo.trn import training_offsets_caveat
 
 # The NLL entry of a card's model-index, as zoo.registry.card writes it.
 _NLL = re.compile(r"\{type: nll, value: ([^,]+),")
@@ -28,12 +29,14 @@ _NLL = re.compile(r"\{type: nll, value: ([^,]+),")
 
 def describe_export(folder: Path) -> dict[str, Any] | None:
     r"""One export folder's line: model, family, dataset, shapes, test NLL (from its card),
-    batch-1 ``log_prob`` latency (from its bench); ``None`` if it is not an export folder."""
+    batch-1 ``log_prob`` latency (from its bench), and the caveat of a TRN model trained on
+    offsets short of its search radius; ``None`` if it is not an export folder."""
     try:
         manifest = json.loads((folder / MANIFEST).read_text())
         check_manifest(manifest)
     except (OSError, ValueError, InputError):
         return None
+    geometry = manifest.get("dataset", {}).get("geometry") or {}
     row = {
         "folder": str(folder),
         "model_id": manifest["model_id"],
@@ -43,6 +46,8 @@ def describe_export(folder: Path) -> dict[str, Any] | None:
         "condition_shape": manifest["condition_shape"],
         "nll": None,
         "log_prob_us": None,
+        "max_offset": geometry.get("max_offset"),
+        "caveat": training_offsets_caveat(geometry),
     }
     try:
         found = _NLL.search((folder / "README.md").read_text())
@@ -81,7 +86,17 @@ def catalogue_table(rows: list[dict[str, Any]], root: Path) -> Any:
     from rich.table import Table
 
     table = Table(title=f"{len(rows)} exported models under {root}")
-    for column in ("model", "family", "dataset", "K", "condition", "test NLL", "log_prob µs"):
+    columns = (
+        "model",
+        "family",
+        "dataset",
+        "K",
+        "condition",
+        "offsets",
+        "test NLL",
+        "log_prob µs",
+    )
+    for column in columns:
         # Ids fold rather than end in an ellipsis: a list of models is read to find one.
         table.add_column(
             column, justify="right" if column in ("K", "test NLL") else "left", overflow="fold"
@@ -93,10 +108,23 @@ def catalogue_table(rows: list[dict[str, Any]], root: Path) -> Any:
             row["dataset"] or "",
             str(row["K"]),
             "×".join(map(str, row["condition_shape"])),
+            _offsets(row),
             f"{row['nll']:.4f}" if row["nll"] is not None else "",
             f"{row['log_prob_us']:.1f}" if row["log_prob_us"] is not None else "",
         )
+    table.caption = _caveats(rows)
     return table
+
+
+def _offsets(row: dict[str, Any]) -> str:
+    r"""The true offsets of a TRN model's training surfaces, ``±4 px``; empty for others."""
+    return f"±{row['max_offset']:g} px" if row.get("max_offset") is not None else ""
+
+
+def _caveats(rows: list[dict[str, Any]]) -> str | None:
+    r"""Each distinct caveat of the rows once, after the offsets it is about."""
+    caveats = {_offsets(row): row["caveat"] for row in rows if row.get("caveat")}
+    return "\n".join(f"offsets {offsets}: {line}" for offsets, line in caveats.items()) or None
 
 
 def registry_catalogue(
@@ -148,7 +176,7 @@ def registry_table(where: str, rows: list[dict[str, Any]]) -> Any:
     table = Table(title=f"{len(rows)} models in {where}")
     # A name is read to be typed: whole on one line, the other columns fold around it.
     table.add_column("model", no_wrap=True)
-    for column in ("K", "condition", "NLL", "µs", "MB", "cached"):
+    for column in ("K", "condition", "offsets", "NLL", "µs", "MB", "cached"):
         numeric = column in ("K", "NLL", "µs", "MB")
         table.add_column(column, justify="right" if numeric else "left", overflow="fold")
     for row in rows:
@@ -156,13 +184,16 @@ def registry_table(where: str, rows: list[dict[str, Any]]) -> Any:
             f"{row['model_id']}@{row['version']}",
             str(row.get("K", "")),
             "×".join(map(str, row.get("condition_shape", ()))),
+            _offsets(row),
             f"{row['nll']:.3f}" if row.get("nll") is not None else "",
             f"{row['log_prob_us']:.0f}" if row.get("log_prob_us") is not None else "",
             f"{row['bytes'] / 1e6:.1f}" if row.get("bytes") else "",
             ", ".join(row["cached"]) or "no",
         )
-    table.caption = (
+    legend = (
         "model: family.dataset@version; NLL: test NLL (nats) from its card; µs: batch-1 "
         "log_prob from its bench.json"
     )
+    caveats = _caveats(rows)
+    table.caption = legend + (f"\n{caveats}" if caveats else "")
     return table

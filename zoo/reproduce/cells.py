@@ -445,19 +445,15 @@ _TRN = (
 )
 
 # Table II's second column, the closed loop's regime (datasets/trn-loop.toml): true offsets over
-# the whole search range, 65 x 65 conditions. Its rows are trn-synthetic's; their pixels cost
-# the encoder 2.5 times those of trn-synthetic, so the gmm runs 24 epochs where trn-synthetic's
-# runs 40, and the flow the 12 of its trn-synthetic cell.
-_LOOP_EPOCHS = {"fixed-gaussian": {}, "gmm": {"max_epochs": 24}, "flow": {"max_epochs": 12}}
+# the whole search range. Version 1.0.0's 65 x 65 conditions cost the encoder 2.5 times the
+# pixels of trn-synthetic's, and its gmm ran 24 epochs (87 minutes) where trn-synthetic's runs
+# 40, still falling; 2.0.0 crops them to trn-synthetic's 41 x 41, so its rows are
+# trn-synthetic's cells as they are, epochs included.
+_LOOP_ROWS = ("fixed-gaussian", "gmm", "gmm-ensemble", "flow", "sged-mixture")
 _LOOP = tuple(
-    dataclasses.replace(
-        cell,
-        column="trn-loop",
-        training={**cell.training, **_LOOP_EPOCHS[cell.name]},
-        paper_row=None,
-    )
+    dataclasses.replace(cell, column="trn-loop", paper_row=None)
     for cell in _TRN
-    if cell.name in _LOOP_EPOCHS
+    if cell.name in _LOOP_ROWS
 )
 
 TABLES: dict[str, Table] = {

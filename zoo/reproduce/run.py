@@ -146,9 +146,10 @@ def reproduce(
         data_root, results, cards = root / "datasets", root / "results", root / "cards"
 
     start = time.perf_counter()
-    built = {}
+    built, datasets = {}, {}
     for column in table.columns:
         recipe = column_recipe(column, quick)
+        datasets[column] = f"{recipe.name}@{recipe.version}"
         folder = data_root / recipe.name / recipe.version
         if any(cell.column == column for cell in selected):
             dataset_cards = None if quick else Path("cards/datasets")
@@ -183,6 +184,8 @@ def reproduce(
             records.setdefault(task.cell.column, []).append(record)
             folders.setdefault(task.cell.column, {})[task.cell.name] = task.folder
     result = table_json(table, records, folders)
+    for column, entry in result["columns"].items():
+        entry["dataset"] = datasets[column]
     json_path, markdown_path = results / f"{name}.json", results / f"{name}.md"
     _keep_earlier_cells(result, json_path, table)
     machine = describe_machine()
@@ -204,7 +207,8 @@ def _keep_earlier_cells(result: dict[str, Any], path: Path, table: Table) -> Non
     r"""Keeps the cells of the table already written at ``path`` that this root holds no
     record of, each with the command and machine that wrote it, so that a cell run elsewhere
     (or before) stays in the table: a whole column, or the rows of a column that this root
-    holds other rows of. A cell with a record here is this root's alone."""
+    holds other rows of, when they were scored on the same version of its dataset. A cell with
+    a record here is this root's alone."""
     if not path.is_file():
         return
     earlier = json.loads(path.read_text())
@@ -219,7 +223,7 @@ def _keep_earlier_cells(result: dict[str, Any], path: Path, table: Table) -> Non
             merged[column] = before
         elif now is not None:
             merged[column] = now
-            if before is not None:
+            if before is not None and before.get("dataset") == now["dataset"]:
                 now["rows"] = _merged_rows(table, column, now["rows"], before, by)
     result["columns"] = merged
 

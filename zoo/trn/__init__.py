@@ -51,6 +51,7 @@ __all__ = [
     "read_terrain_image",
     "recentre",
     "refine",
+    "training_offsets_caveat",
 ]
 
 from .camera import CameraEffects
@@ -58,5 +59,11 @@ from .config import TRNConfig
 from .image import read_terrain_image
 from .matching import CLASSES, recentre, refine
 from .ncc import ncc_surface
-from .source import LandmarkMatch, SurfaceDraw, SurfaceSimulator, match_landmarks
+from .source import (
+    LandmarkMatch,
+    SurfaceDraw,
+    SurfaceSimulator,
+    match_landmarks,
+    training_offsets_caveat,
+)
 from .terrain import TERRAINS

@@ -45,6 +45,9 @@ class TRNConfig:
             :math:`S / 2 + \lceil` ``max_offset`` :math:`\rceil`, which holds every residual,
             since a peak lies within :math:`S / 2` of the window centre and the truth within
             ``max_offset``.
+        crop: The side :math:`C` of the re-centred surface, an odd number of pixels; ``None``
+            for :math:`2B`, the whole surface about any peak. A smaller crop keeps the pixels
+            about the peak, where an inlier's surface is, and leaves the bounds as they are.
     """
 
     template_size: int = 32
@@ -56,6 +59,7 @@ class TRNConfig:
     image: str | None = None
     effects: CameraEffects = field(default_factory=CameraEffects)
     bound: float | None = None
+    crop: int | None = None
 
     def __post_init__(self) -> None:
         T, W = self.template_size, self.window_size
@@ -88,6 +92,16 @@ class TRNConfig:
                 f"the residual bound must be B with 2B an odd number of pixels, at least 3 "
                 f"(for example 16.5 or {(W - T + 1) / 2 + math.ceil(self.max_offset):g}), so "
                 f"residual bins of one pixel line up with surface pixels; got {self.bound}"
+            )
+        if self.crop is not None and (
+            isinstance(self.crop, bool)
+            or not isinstance(self.crop, int)
+            or self.crop < 3
+            or self.crop % 2 == 0
+        ):
+            raise ValueError(
+                f"crop must be an odd number of pixels of at least 3, so the peak is the "
+                f"centre pixel; got {self.crop!r}"
             )
         if not 0 <= self.rotation <= 45:
             raise ValueError(f"rotation must lie in [0, 45] degrees, got {self.rotation}")
@@ -155,6 +169,8 @@ class TRNConfig:
         r"""The flat, JSON-ready form :meth:`from_mapping` reads."""
         data = asdict(self)
         data.pop("bound")
+        if data["crop"] is None:
+            data.pop("crop")  # recipes written before the crop existed keep their hash
         effects = data.pop("effects")
         data.update({k: list(v) if isinstance(v, tuple) else v for k, v in effects.items()})
         return data
@@ -173,7 +189,10 @@ class TRNConfig:
 
     @property
     def condition_size(self) -> int:
-        r"""Side :math:`2B` of the re-centred surface, one pixel per residual bin."""
+        r"""Side :math:`C` of the re-centred surface: ``crop``, or :math:`2B`, one pixel per
+        residual bin."""
+        if self.crop is not None:
+            return self.crop
         return round(2 * self.residual_bound)
 
     @property

@@ -5,9 +5,17 @@ References:
     | (Section V: the similarity surface is the condition, the 2-D peak pixel error the residual)
 """
 
-__all__ = ["LandmarkMatch", "SurfaceDraw", "SurfaceSimulator", "match_landmarks"]
+__all__ = [
+    "LandmarkMatch",
+    "SurfaceDraw",
+    "SurfaceSimulator",
+    "match_landmarks",
+    "training_offsets_caveat",
+]
 
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -258,3 +266,30 @@ class SurfaceSimulator:
             "multi_peak_ratio": MULTI_PEAK_RATIO,
             "strong_peak": STRONG_PEAK,
         }
+
+
+def training_offsets_caveat(
+    geometry: Mapping[str, Any], radius: float | None = None
+) -> str | None:
+    r"""One line for a model of TRN surfaces whose training offsets fall short of the search
+    radius, as a card, ``zoo models`` and ``zoo fly`` say it; ``None`` for one that covers it.
+
+    Its density of the surfaces beyond those offsets is an extrapolation: the learned
+    ``trn-synthetic`` models (±4 px) lose track when the filter drifts beyond them
+    (``benchmarks/flight.py --suite stress``), where the ``trn-loop`` models (±16 px) hold it.
+
+    Arguments:
+        geometry: A dataset's :attr:`SurfaceSimulator.geometry`, as its manifest records it.
+        radius: The search radius in pixels; by default the geometry's own, half its
+            ``search_range``.
+    """
+    offset = geometry.get("max_offset")
+    if radius is None and geometry.get("search_range") is not None:
+        radius = geometry["search_range"] / 2
+    if offset is None or radius is None or offset >= radius:
+        return None
+    return (
+        f"trained on true offsets within ±{offset:g} px of the window centre, short of the "
+        f"{radius:g} px search radius: beyond ±{offset:g} px its density is an extrapolation, "
+        "where the learned ±4 px models lose track and the trn-loop models hold it"
+    )
