@@ -1,22 +1,22 @@
 """Every model in the loop of simulated TRN flights: fix and filter errors, lost track, timing.
 
-Flies each exported model (by default every family trained on `--dataset`, trn-synthetic@1.0.0
-or trn-loop@1.0.0, with that dataset's fixed Gaussian + uniform background as current
-practice) over the benchmark flight with several seeds (each seed a different procedural map,
-path, odometry and camera), with
-`zoo.estimators.fly_model`: a particle filter of 1,000 particles and the per-frame fix over 30
-landmarks a frame. Pools the frames of all seeds per model and reports CEP50, p90, RMSE, the
-fraction of frames beyond 3x the best model's median, lost track (filter error beyond the search
-radius), 95%-ellipse coverage and NEES, and the time per frame on one core (onnxruntime and
-numpy on one thread; the likelihood call, the filter update, the fix and both together). It
-also flies the best learned model with a plain bootstrap filter (no proposal about the fix) and
-with progressive correction, to measure what the proposal buys, and times the flight simulator
-itself, and the fix error of an oracle that averages the true inliers (the floor of any
-density that weighs inliers alike). Prints the tables and writes benchmarks/results/flight.json,
-and the first seed's tracks, errors and their CDFs in benchmarks/results/flight/. The filter's
-proposal settings (`FilterSettings`) were chosen on the first 40 frames of seed 7373, which the
-default seeds leave out. With `--estimator gtsam` each model with Gaussian params also fixes
-every frame by Levenberg-Marquardt on GTSAM factors from the same matches (a row of its own).
+Flies each exported model (by default every family trained on `--dataset`, trn-synthetic or
+trn-loop, with that dataset's fixed Gaussian + uniform background as current practice) over the
+benchmark flight with several seeds (each seed a different procedural map, path, odometry and
+camera), with `zoo.estimators.fly_model`: a particle filter of 1,000 particles and the per-frame
+fix over 30 landmarks a frame. Pools the frames of all seeds per model and reports CEP50, p90,
+RMSE, the fraction of frames beyond 3x the best model's median, lost track (filter error beyond
+the search radius), 95%-ellipse coverage and NEES, and the time per frame on one core
+(onnxruntime and numpy on one thread; the likelihood call, the filter update, the fix and both
+together). It also flies the best learned model with a plain bootstrap filter (no proposal about
+the fix) and with progressive correction, to measure what the proposal buys, and times the
+flight simulator itself, and the fix error of an oracle that averages the true inliers (the
+floor of any density that weighs inliers alike). Prints the tables and writes
+benchmarks/results/flight.json, and the first seed's tracks, errors and their CDFs in
+benchmarks/results/flight/. The filter's proposal settings (`FilterSettings`) were chosen on the
+first 40 frames of seed 7373, which the default seeds leave out. With `--estimator gtsam` each
+model with Gaussian params also fixes every frame by Levenberg-Marquardt on GTSAM factors from
+the same matches (a row of its own).
 
 With `--estimator gsf` (and `--estimator ekf`) each model with params also flies the loop
 with the Gaussian-sum filter (the robust EKF), a row `<model> · gsf` beside its particle filter.
@@ -27,7 +27,8 @@ map, which needs scikit-image) with three seeds of each recipe's own, every mode
 `STRESS_MODELS` that is exported: per flight and model the errors, lost track, coverage and
 NEES, the windows' true offsets, and after each textureless stretch the frames to re-acquire
 and the filter's re-acquisition events; a learned model is judged against the fixed Gaussian +
-background of its own dataset. It writes benchmarks/results/flight_stress.json.
+background of its own dataset and, a trn-loop model, against the best learned trn-synthetic
+model that held track on that flight. It writes benchmarks/results/flight_stress.json.
 
     python benchmarks/flight.py [--seeds 7374 7375 7376] [--frames 200] [--models DIR ...]
         [--dataset trn-synthetic] [--estimator gtsam|gsf|ekf ...] [--json FILE]
@@ -63,7 +64,7 @@ from zoo.estimators.landmark_mixtures import check_params  # noqa: E402
 from zoo.estimators.navigation import error_summary  # noqa: E402
 from zoo.runtime import DensityModel  # noqa: E402
 
-FAMILIES = ("fixed-gaussian", "gaussian", "gmm", "discretized", "flow")
+FAMILIES = ("fixed-gaussian", "gaussian", "gmm", "discretized", "flow", "sged-mixture")
 CAPS = (1, 2, 4, 8, 16)
 TARGETS = {
     "fix_cep50_reduction": 0.50,
@@ -76,6 +77,7 @@ TARGETS = {
     "other_fix_ms": 10.0,
     "gsf_cep50_within": 0.10,
     "gsf_update_ms": 3.0,
+    "sharp_line_within": 1.05,
 }
 
 
@@ -144,11 +146,15 @@ def pooled_rows(per_seed: list[dict], names) -> tuple[dict, float]:
 
 
 def load_models(folders) -> dict:
-    """The exported models by model id."""
+    """The exported models by model id; a second model of the same id (another version of its
+    dataset) by its id and dataset."""
     models = {}
     for folder in folders:
         model = DensityModel.load(folder)
-        models[model.model_id] = model
+        name = model.model_id
+        if name in models:
+            name = f"{name} ({model.manifest['dataset']['identifier']})"
+        models[name] = model
     return models
 
 
@@ -356,7 +362,7 @@ def reacquisition_summary(per_seed: list[dict], name: str) -> dict:
 STRESS_MODELS = tuple(
     Path("export") / f"{family}.{dataset}"
     for dataset in ("trn-loop", "trn-synthetic")
-    for family in ("fixed-gaussian", "gmm")
+    for family in ("fixed-gaussian", "gmm", "sged-mixture")
 )
 
 
@@ -403,6 +409,7 @@ def stress(args, console) -> None:
                     },
                 }
             )
+        sharp = sharp_line(rows)
         for name, row in rows.items():
             if " · " in name:
                 continue
@@ -410,7 +417,8 @@ def stress(args, console) -> None:
             baseline = rows.get(f"fixed-gaussian.{dataset}")
             if family == "fixed-gaussian" or baseline is None:
                 continue
-            targets.append(stress_targets(recipe.name, name, row, baseline))
+            versus = sharp if dataset == "trn-loop" else None
+            targets.append(stress_targets(recipe.name, name, row, baseline, versus))
     for target in targets:
         verdict = "met " if all(target["met"].values()) else "MISS"
         missed = [key for key, met in target["met"].items() if not met]
@@ -428,8 +436,27 @@ def stress(args, console) -> None:
     console.print(f"wrote {args.json}")
 
 
-def stress_targets(flight: str, name: str, row: dict, baseline: dict) -> dict:
-    """The stress flight's targets for a learned model against its baseline."""
+def sharp_line(rows: dict) -> tuple[str, dict] | None:
+    """The learned trn-synthetic model (±4 px offsets) of the lowest filter CEP50 among those
+    that held track on the flight, if any: what a loop model is to match where it holds."""
+    held = {
+        name: row
+        for name, row in rows.items()
+        if name.endswith(".trn-synthetic")
+        and not name.startswith("fixed-gaussian.")
+        and row["filter"]["lost_episodes"] == 0
+    }
+    if not held:
+        return None
+    best = min(held, key=lambda name: held[name]["filter"]["cep50"])
+    return best, held[best]
+
+
+def stress_targets(
+    flight: str, name: str, row: dict, baseline: dict, sharp: tuple[str, dict] | None = None
+) -> dict:
+    """The stress flight's targets for a learned model against its baseline and, for a loop
+    model, against the sharp line's best where it held track (`sharp`, CEP50 within 5%)."""
     ours, theirs = row["reacquisition"], baseline["reacquisition"]
     low, high = TARGETS["coverage_95"]
     # Re-acquiring no later: never more stretches left unrecovered, and no slower on average.
@@ -438,7 +465,7 @@ def stress_targets(flight: str, name: str, row: dict, baseline: dict) -> dict:
         and theirs["frames_mean"] is not None
         and ours["frames_mean"] > theirs["frames_mean"]
     )
-    return {
+    target = {
         "flight": flight,
         "model": name,
         "values": {
@@ -457,6 +484,12 @@ def stress_targets(flight: str, name: str, row: dict, baseline: dict) -> dict:
             "coverage": low <= row["filter"]["coverage_95"] <= high,
         },
     }
+    if sharp is not None:
+        other, theirs = sharp
+        target["values"]["sharp_line"] = [other, theirs["filter"]["cep50"]]
+        limit = TARGETS["sharp_line_within"] * theirs["filter"]["cep50"]
+        target["met"]["cep50_vs_sharp_line"] = row["filter"]["cep50"] <= limit
+    return target
 
 
 def reacquisition_table(flight: str, rows: dict) -> Table:

@@ -12,8 +12,9 @@ otherwise, and scores every model on them:
 - the per-frame fix error (`frame_fix` over a frame of LANDMARKS surfaces that share one
   offset, the search centred on the window centre, as the loop's fix is) per offset.
 
-Each model sees the surfaces cropped to its own condition side (41 for trn-synthetic's, 65 for
-trn-loop's); both crops hold the same surface about the same peak. A model that learned where
+Each model sees the surfaces cropped to its own condition side (41 for trn-synthetic's and
+trn-loop@2.0.0's, 65 for trn-loop@1.0.0's); every crop holds the same surface about the same
+peak. A model that learned where
 its recipe put the truth, rather than reading the surface, scores correct matches worse the
 farther they lie from the centre. Writes benchmarks/results/offset_sweep.json and .png.
 
@@ -162,7 +163,11 @@ def main() -> None:
     models = {}
     for folder in folders:
         model = DensityModel.load(folder, out_of_range="ignore")
-        models[model.model_id] = model
+        # Two versions of a dataset's model share its id: the dataset tells them apart.
+        name = model.model_id
+        if name in models:
+            name = f"{name} ({model.manifest['dataset']['identifier']})"
+        models[name] = model
     started = time.perf_counter()
     drawn = surfaces(args.frames, args.seed)
     simulated = time.perf_counter() - started
