@@ -8,7 +8,8 @@ for the benchmark flight, left out of `benchmarks/flight.py`'s seeds) with the w
 the truth plus a filter's error (N(0, 0.05 px) per axis, the filters' CEP50 there), scores each
 model on those matches cropped to its own condition side, and on its own dataset's test split,
 and gives the class mix and the NLL per match class of both, each model beside the fixed
-Gaussian + background of its dataset. Writes benchmarks/results/flight_surfaces.json.
+Gaussian + background of its dataset (the test split where that dataset is built under
+`--data-root`). Writes benchmarks/results/flight_surfaces.json.
 
     python benchmarks/flight_surfaces.py --models DIR ... [--recipe flights/benchmark.toml]
 """
@@ -51,11 +52,14 @@ def flight_matches(recipe_path: Path, seed: int) -> dict:
     return {key: np.concatenate(value) for key, value in parts.items()}
 
 
-def test_rows(model: DensityModel, data_root: Path) -> dict:
-    """The test split of the model's own dataset."""
+def test_rows(model: DensityModel, data_root: Path) -> dict | None:
+    """The test split of the model's own dataset; None where it is not built."""
     identifier = model.manifest["dataset"]["identifier"]
     name, version = identifier.split("@")
-    rows = Dataset.open(data_root / name / version).split("test").load(labels=True)
+    folder = data_root / name / version
+    if not (folder / "manifest.json").is_file():
+        return None
+    rows = Dataset.open(folder).split("test").load(labels=True)
     return {key: rows[key] for key in ("condition", "residual", "match_class")}
 
 
@@ -99,13 +103,12 @@ def main() -> None:
         model = DensityModel.load(folder, out_of_range="ignore")
         name = f"{model.model_id} ({model.manifest['dataset']['identifier']})"
         test = test_rows(model, args.data_root)
-        results[name] = {
-            "flight": per_class(model, flown),
-            "test": per_class(model, test),
-            "test_mix": {
+        results[name] = {"flight": per_class(model, flown), "test": None, "test_mix": None}
+        if test is not None:
+            results[name]["test"] = per_class(model, test)
+            results[name]["test_mix"] = {
                 c: float(np.mean(test["match_class"] == i)) for i, c in enumerate(CLASSES)
-            },
-        }
+            }
     out = Table(title=f"NLL per match class: {args.recipe} frames against the test split")
     for column in ("model", "inlier: flight", "inlier: test", "outlier: flight",
                    "outlier: test", "multi-peak: flight", "multi-peak: test"):  # fmt: skip
@@ -114,10 +117,11 @@ def main() -> None:
         cells = []
         for match_class in CLASSES:
             for where in ("flight", "test"):
-                cell = row[where][match_class]
-                cells.append(
-                    "—" if cell["nll"] is None else f"{cell['nll']:.3f} ± {cell['se']:.3f}"
-                )
+                cell = (row[where] or {}).get(match_class, {})
+                if cell.get("nll") is None:
+                    cells.append("—")
+                else:
+                    cells.append(f"{cell['nll']:.3f} ± {cell['se']:.3f}")
         out.add_row(name, *cells)
     console.print(out)
     console.print(f"flight class mix: {mix} over {len(flown['residual'])} matches")

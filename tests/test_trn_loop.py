@@ -6,7 +6,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from scipy import stats
 
 from zoo.data.recipe import load_recipe
 from zoo.data.sources import open_source
@@ -28,14 +27,14 @@ def _peak_offsets(condition: np.ndarray, search: int) -> np.ndarray:
     return np.stack([c - first_row - search, c - first_col - search], axis=1)
 
 
-def test_the_loop_recipe_covers_the_search_range():
+def test_the_loop_recipe_covers_the_search_range_and_holds_half_its_rows_near_the_centre():
     recipe = load_recipe(RECIPE)
     source = open_source(recipe)
     config = source.simulator.config
     search = config.surface_size // 2
     assert config.max_offset == search == 16
-    # 2.0.0 crops the conditions to trn-synthetic's 41 x 41; the bounds still hold every
-    # residual of the whole search range.
+    # Since 2.0.0 the conditions are cropped to trn-synthetic's 41 x 41; the bounds still hold
+    # every residual of the whole search range.
     assert config.residual_bound == 32.5 and source.condition_shape == (41, 41)
 
     # Uncropped, the padding shows both edges of the window, and so the peak's offset.
@@ -44,13 +43,17 @@ def test_the_loop_recipe_covers_the_search_range():
     assert np.abs(draw.residual).max() <= 32.5  # the bounds hold every residual
     inlier = draw.match_class == 0
     # An inlier's peak is the truth to within a pixel or so: its offset is the true one, and
-    # those spread uniformly over ±16 px per axis.
+    # those reach the whole ±16 px per axis.
     offsets = _peak_offsets(draw.condition[inlier], search).ravel()
     assert inlier.sum() > 120
     assert offsets.min() <= -13 and offsets.max() >= 13
-    uniform = stats.uniform(loc=-search - 0.5, scale=2 * search + 1)
-    assert stats.kstest(offsets + np.random.default_rng(1).uniform(-0.5, 0.5, offsets.size),
-                        uniform.cdf).pvalue > 1e-3  # fmt: skip
+    # Half the rows within ±4 px per axis, half uniform over ±16: the share of inliers whose
+    # peaks lie beyond 5 px on some axis is that of the uniform half, 0.5 * (1 - 11 / 32)^2.
+    assert config.near_fraction == 0.5 and config.near_offset == 4.0
+    peaks = _peak_offsets(draw.condition[inlier], search)
+    far = np.abs(peaks).max(axis=1) > 5
+    expected = 0.5 * (1 - (11 / 32) ** 2)
+    assert abs(far.mean() - expected) < 4 * np.sqrt(expected * (1 - expected) / len(far))
 
 
 def test_surfaces_drawn_at_chosen_offsets():

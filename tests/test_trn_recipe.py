@@ -38,6 +38,10 @@ def test_defaults_and_geometry():
         config.condition_size == 41 and TRNConfig.from_mapping(whole.options).condition_size == 65
     )
     assert TRNConfig.from_mapping(config.to_mapping()) == config and cropped.hash != whole.hash
+    near = parse_recipe({**VALID, "simulator": {**loop, "near_fraction": 0.5}})
+    config = TRNConfig.from_mapping(near.options)
+    assert (config.near_fraction, config.near_offset) == (0.5, 4.0) and near.hash != whole.hash
+    assert TRNConfig.from_mapping(config.to_mapping()) == config
 
 
 @pytest.mark.parametrize(
@@ -58,6 +62,8 @@ def test_defaults_and_geometry():
         ({"bounds": [[-16.5, 16.5], [-12.5, 12.5]]}, "[-B, B] in both dimensions"),
         ({"bounds": [-10.5, 16.5]}, "[-B, B] in both dimensions"),
         ({"simulator": {"image": "absent.png"}}, "cannot read terrain image"),
+        ({"simulator": {"near_fraction": 1.5}}, "near_fraction is a share in [0, 1]"),
+        ({"simulator": {"near_offset": 6.0}}, "near_offset must lie in [0, max_offset = 4]"),
         ({"simulator": {"crop": 40}}, "crop must be an odd number of pixels of at least 3"),
         ({"simulator": {"crop": 1}}, "crop must be an odd number of pixels of at least 3"),
         ({"simulator": {"crop": "41"}}, "crop must be an odd number of pixels of at least 3"),

@@ -34,6 +34,10 @@ class TRNConfig:
             location; the surface has :math:`S = W - T + 1` placements per axis.
         max_offset: Largest true offset of the landmark from the window centre per axis, in
             pixels (the navigation prior's error); offsets are uniform and sub-pixel.
+        near_fraction: The share of rows whose true offset is drawn within ``near_offset``
+            instead, as a filter that holds its lock places most of its windows: the loop's
+            offsets are mostly small and sometimes reach ``max_offset``.
+        near_offset: Largest true offset per axis of those rows, in pixels.
         rotation: Largest rotation error between map and camera, in degrees.
         scale: Largest relative scale error between map and camera.
         terrain: Weight of each procedural terrain type (:data:`zoo.trn.TERRAINS`).
@@ -53,6 +57,8 @@ class TRNConfig:
     template_size: int = 32
     window_size: int = 64
     max_offset: float = 4.0
+    near_fraction: float = 0.0
+    near_offset: float = 4.0
     rotation: float = 3.0
     scale: float = 0.03
     terrain: dict[str, float] = field(default_factory=lambda: dict(DEFAULT_TERRAIN_WEIGHTS))
@@ -81,6 +87,13 @@ class TRNConfig:
             raise ValueError(
                 f"max_offset must lie in [0, {search:g}] (half the search range "
                 f"window_size - template_size), got {self.max_offset}"
+            )
+        if not 0 <= self.near_fraction <= 1:
+            raise ValueError(f"near_fraction is a share in [0, 1], got {self.near_fraction}")
+        if not 0 <= self.near_offset <= self.max_offset:
+            raise ValueError(
+                f"near_offset must lie in [0, max_offset = {self.max_offset:g}], got "
+                f"{self.near_offset}"
             )
         if self.bound is not None and (
             not math.isfinite(self.bound)
@@ -153,7 +166,7 @@ class TRNConfig:
                 value = _number(value, key)
             effects[key] = value
         options = {key: table[key] for key in own & set(table)}
-        for key in ("max_offset", "rotation", "scale"):
+        for key in ("max_offset", "near_fraction", "near_offset", "rotation", "scale"):
             if key in options:
                 options[key] = _number(options[key], key)
         if "terrain" in options:
@@ -169,8 +182,12 @@ class TRNConfig:
         r"""The flat, JSON-ready form :meth:`from_mapping` reads."""
         data = asdict(self)
         data.pop("bound")
+        # Recipes written before the crop and the near offsets existed keep their hash.
         if data["crop"] is None:
-            data.pop("crop")  # recipes written before the crop existed keep their hash
+            data.pop("crop")
+        if data["near_fraction"] == 0:
+            data.pop("near_fraction")
+            data.pop("near_offset")
         effects = data.pop("effects")
         data.update({k: list(v) if isinstance(v, tuple) else v for k, v in effects.items()})
         return data

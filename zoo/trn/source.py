@@ -209,6 +209,9 @@ class SurfaceSimulator:
         kinds = rng.choice(len(self.terrain_names), n, p=self.terrain_weights).astype(np.int8)
         reference, scene = self._patches(rng, kinds)
         offset = rng.uniform(-config.max_offset, config.max_offset, (n, 2))
+        if config.near_fraction > 0:
+            near = rng.random(n) < config.near_fraction
+            offset[near] = rng.uniform(-config.near_offset, config.near_offset, (near.sum(), 2))
         angle = np.radians(rng.uniform(-config.rotation, config.rotation, n))
         scale = 1 + rng.uniform(-config.scale, config.scale, n)
         match = match_landmarks(rng, reference, scene, offset, angle, scale, config)
@@ -260,6 +263,8 @@ class SurfaceSimulator:
             "condition_shape": list(self.condition_shape),
             "patch_size": config.patch_size,
             "max_offset": config.max_offset,
+            "near_fraction": config.near_fraction,
+            "near_offset": config.near_offset,
             "recentring": "crop about the integer peak, padded with -1",
             "residual": "true minus sub-pixel peak location (row, column), pixels",
             "outlier_radius": OUTLIER_RADIUS,
