@@ -169,7 +169,7 @@ def test_a_root_holding_another_recipe_under_the_same_name_is_refused(tmp_path):
 
 def test_the_tables_ensembles_are_five_seeds_of_their_gmm_rows():
     columns = [("table1", column) for column in TABLES["table1"].columns]
-    for table, column in [*columns, ("table2", "trn-synthetic"), ("table2", "trn-loop")]:
+    for table, column in [*columns, ("table2", "trn-synthetic")]:
         cells = {cell.name: cell for cell in select_cells(TABLES[table], [column], None)}
         gmm, ensemble = cells["gmm"], cells["gmm-ensemble"]
         assert (ensemble.family, ensemble.member_family, ensemble.seeds) == ("ensemble", "gmm", 5)

@@ -447,9 +447,10 @@ _TRN = (
 # Table II's second column, the closed loop's regime (datasets/trn-loop.toml): true offsets over
 # the whole search range. Version 1.0.0's 65 x 65 conditions cost the encoder 2.5 times the
 # pixels of trn-synthetic's, and its gmm ran 24 epochs (87 minutes) where trn-synthetic's runs
-# 40, still falling; 2.0.0 crops them to trn-synthetic's 41 x 41, so its rows are
-# trn-synthetic's cells as they are, epochs included.
-_LOOP_ROWS = ("fixed-gaussian", "gmm", "gmm-ensemble", "flow", "sged-mixture")
+# 40, still falling; since 2.0.0 they are cropped to trn-synthetic's 41 x 41, so its rows are
+# trn-synthetic's cells as they are, epochs included. No ensemble yet: five gmm trainings of
+# 22 minutes each on one core, and five times the gmm's likelihood in a frame of the loop.
+_LOOP_ROWS = ("fixed-gaussian", "gmm", "flow", "sged-mixture")
 _LOOP = tuple(
     dataclasses.replace(cell, column="trn-loop", paper_row=None)
     for cell in _TRN
