@@ -171,6 +171,28 @@ def test_bad_input_is_one_line_exit_2_and_loses_nothing(
     assert json.loads((out / "trn-small" / "1.0.0" / "manifest.json").read_text())["rows"] == 200
 
 
+def test_a_changed_recipe_of_a_carded_version_is_refused_and_its_card_kept(tmp_path, capsys):
+    cards = tmp_path / "cards"
+    arguments = ["--out", str(tmp_path / "first"), "--cards", str(cards)]
+    assert run(["build-data", str(_recipe(tmp_path)), *arguments]) == 0
+    card = cards / "trn-small-1.0.0.md"
+    before = card.read_text()
+    assert "41² pixels, one per residual bin of 1 px" in before
+    # Another crop and offsets under the same version, built elsewhere: the committed card
+    # describes the other recipe, so the build is refused before it writes anything.
+    changed = _recipe(tmp_path, simulator="crop = 21\nmax_offset = 8.0\nnear_fraction = 0.5")
+    elsewhere = tmp_path / "second"
+    assert run(["build-data", str(changed), "--out", str(elsewhere), "--cards", str(cards)]) == 2
+    assert "is the card of another recipe of trn-small@1.0.0" in _one_line_error(capsys)
+    assert card.read_text() == before and not elsewhere.exists()
+    # Under a version of its own it builds, and its card says how it differs.
+    (tmp_path / "trn-small.toml").write_text(changed.read_text().replace("1.0.0", "2.0.0"))
+    assert run(["build-data", str(changed), "--out", str(elsewhere), "--cards", str(cards)]) == 0
+    text = (cards / "trn-small-2.0.0.md").read_text()
+    assert "21² pixels about the peak, within residual bounds 49 px wide" in text
+    assert "±4 px of the window centre per axis in 50% of the rows, ±8 px in the others" in text
+
+
 def test_datasets_without_labels(tiny_recipe, tmp_path):
     folder = build_dataset(load_recipe(tiny_recipe()), root=tmp_path, progress=False).folder
     data = Dataset.open(folder)

@@ -14,7 +14,7 @@ from zoo.core.claim import CLAIM, claim
 from zoo.core.files import write_json
 from zoo.core.interrupt import Interrupted
 from zoo.core.pool import task_pool
-from zoo.data.card import write_dataset_card
+from zoo.data.card import check_dataset_card, write_dataset_card
 from zoo.data.manifest import MANIFEST, RECIPE_RECORD, make_manifest
 from zoo.data.recipe import SPLITS, Recipe
 from zoo.data.shards import ShardInfo, read_shard_info, write_shard
@@ -101,7 +101,8 @@ def build_dataset(
         progress: Show a progress bar.
 
     Raises:
-        InputError: Another recipe built this name and version, the folder cannot be written,
+        InputError: Another recipe built this name and version, or its card in ``cards_dir``
+            is of another recipe, the folder cannot be written,
             an existing shard no longer matches the manifest, or the source's data is invalid.
     """
     job_index, job_count = shard
@@ -111,6 +112,8 @@ def build_dataset(
         raise InputError(f"workers must be at least 1, got {workers}")
     source = open_source(recipe)
     folder = root / recipe.name / recipe.version
+    if cards_dir is not None:
+        check_dataset_card(recipe.hash, recipe.name, recipe.version, cards_dir)
     _claim_folder(folder, recipe, force)
 
     with claim(folder, "zoo build-data", name=f"{CLAIM}-shard-{job_index}-of-{job_count}"):

@@ -5,12 +5,16 @@ References:
     | https://arxiv.org/abs/1803.09010
 """
 
-__all__ = ["CARD", "dataset_card", "write_dataset_card"]
+__all__ = ["CARD", "check_dataset_card", "dataset_card", "write_dataset_card"]
 
+import re
 from pathlib import Path
 from typing import Any
 
+from zoo.errors import InputError
+
 CARD = "card.md"
+_RECIPE_HASH = re.compile(r"^recipe_hash: ([0-9a-f]+)$", re.MULTILINE)
 
 SOURCE_TEXT = {
     "sged-scalar": (
@@ -130,6 +134,26 @@ def dataset_card(manifest: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def check_dataset_card(recipe_hash: str, name: str, version: str, cards_dir: Path) -> None:
+    r"""Checks that the card of ``name@version`` in ``cards_dir``, if there is one, is of the
+    recipe of ``recipe_hash``: a changed recipe (a new crop, other offsets) must come with a
+    new version, and the card of the one that was built stays as it is.
+
+    Raises:
+        InputError: The card holds another recipe's hash.
+    """
+    path = cards_dir / f"{name}-{version}.md"
+    if not path.is_file():
+        return
+    found = _RECIPE_HASH.search(path.read_text())
+    if found is not None and found.group(1) != recipe_hash:
+        raise InputError(
+            f"{path} is the card of another recipe of {name}@{version} (hash "
+            f"{found.group(1)[:12]}…, this recipe's {recipe_hash[:12]}…): give the changed "
+            "recipe a new version"
+        )
+
+
 def write_dataset_card(manifest: dict[str, Any], folder: Path, cards_dir: Path | None) -> None:
     r"""Writes the card beside the manifest and, if given, into ``cards_dir``."""
     text = dataset_card(manifest)
@@ -144,13 +168,27 @@ def _geometry(manifest: dict[str, Any]) -> list[str]:
     geometry = manifest.get("geometry")
     if not geometry:
         return []
+    offsets = f"±{geometry['max_offset']:g} px of the window centre per axis"
+    if geometry.get("near_fraction"):
+        offsets = (
+            f"±{geometry['near_offset']:g} px of the window centre per axis in "
+            f"{geometry['near_fraction']:.0%} of the rows, ±{geometry['max_offset']:g} px in "
+            "the others"
+        )
+    side = geometry["condition_shape"][0]
+    bins = round(manifest["bounds"]["upper"][0] - manifest["bounds"]["lower"][0])
+    pixels = (
+        f"{side}² pixels, one per residual bin of 1 px"
+        if side == bins
+        else f"{side}² pixels about the peak, within residual bounds {bins} px wide"
+    )
     return [
         f"Templates of {geometry['template_size']} px are matched over search windows of "
         f"{geometry['window_size']} px (a {geometry['search_range']} px search range, "
         f"{geometry['surface_shape'][0]}² placements); the true landmark lies within "
-        f"±{geometry['max_offset']:g} px of the window centre per axis. Conditions are the "
+        f"{offsets}. Conditions are the "
         f"surfaces re-centred on their peaks ({geometry['recentring']}), "
-        f"{geometry['condition_shape'][0]}² pixels, one per residual bin of 1 px. A match is an "
+        f"{pixels}. A match is an "
         f"outlier when its peak is more than {geometry['outlier_radius']:g} px from the truth, "
         f"multi-peak when a second peak of at least {geometry['strong_peak']:g} reaches "
         f"{geometry['multi_peak_ratio']:.0%} of the highest.",
