@@ -27,6 +27,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import argparse  # noqa: E402
 import json  # noqa: E402
+import sys  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
@@ -207,7 +208,7 @@ def main() -> None:
     figure = args.json.with_suffix(".png")
     plot(results, figure)
     payload = {
-        "command": "python benchmarks/offset_sweep.py",
+        "command": " ".join(["python", *sys.argv]),
         "offsets_px": list(OFFSETS),
         "frames_per_offset": args.frames,
         "landmarks_per_frame": LANDMARKS,
