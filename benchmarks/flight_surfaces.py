@@ -24,6 +24,7 @@ import sys  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
+from offset_sweep import crop  # noqa: E402
 from rich.console import Console  # noqa: E402
 from rich.table import Table  # noqa: E402
 
@@ -65,9 +66,7 @@ def test_rows(model: DensityModel, data_root: Path) -> dict | None:
 
 def per_class(model: DensityModel, rows: dict) -> dict:
     """NLL ± SE and row count per match class, the conditions cropped to the model's side."""
-    side = model.condition_shape[0]
-    margin = (rows["condition"].shape[-1] - side) // 2
-    condition = rows["condition"][:, margin : margin + side, margin : margin + side]
+    condition = crop(rows["condition"], model.condition_shape[0])
     log_prob = np.concatenate(
         [
             model.log_prob(condition[i : i + 1024], rows["residual"][i : i + 1024])

@@ -42,6 +42,9 @@ def test_defaults_and_geometry():
     config = TRNConfig.from_mapping(near.options)
     assert (config.near_fraction, config.near_offset) == (0.5, 4.0) and near.hash != whole.hash
     assert TRNConfig.from_mapping(config.to_mapping()) == config
+    # Without near rows, near_offset plays no part: a recipe of offsets below it stays valid.
+    small = parse_recipe({**VALID, "simulator": {"max_offset": 2.0}})
+    assert TRNConfig.from_mapping(small.options).max_offset == 2.0
 
 
 @pytest.mark.parametrize(
@@ -63,7 +66,10 @@ def test_defaults_and_geometry():
         ({"bounds": [-10.5, 16.5]}, "[-B, B] in both dimensions"),
         ({"simulator": {"image": "absent.png"}}, "cannot read terrain image"),
         ({"simulator": {"near_fraction": 1.5}}, "near_fraction is a share in [0, 1]"),
-        ({"simulator": {"near_offset": 6.0}}, "near_offset must lie in [0, max_offset = 4]"),
+        (
+            {"simulator": {"near_fraction": 0.5, "near_offset": 6.0}},
+            "near_offset must lie in [0, max_offset = 4]",
+        ),
         ({"simulator": {"crop": 40}}, "crop must be an odd number of pixels of at least 3"),
         ({"simulator": {"crop": 1}}, "crop must be an odd number of pixels of at least 3"),
         ({"simulator": {"crop": "41"}}, "crop must be an odd number of pixels of at least 3"),

@@ -90,7 +90,7 @@ class TRNConfig:
             )
         if not 0 <= self.near_fraction <= 1:
             raise ValueError(f"near_fraction is a share in [0, 1], got {self.near_fraction}")
-        if not 0 <= self.near_offset <= self.max_offset:
+        if self.near_fraction > 0 and not 0 <= self.near_offset <= self.max_offset:
             raise ValueError(
                 f"near_offset must lie in [0, max_offset = {self.max_offset:g}], got "
                 f"{self.near_offset}"
