@@ -59,7 +59,13 @@ from zoo.errors import InputError, MissingExtra  # noqa: E402
 from zoo.estimators import FilterSettings, Flight, load_flight_recipe  # noqa: E402
 from zoo.estimators.fix import FixSearch  # noqa: E402
 from zoo.estimators.flight_plots import plot_flight  # noqa: E402
-from zoo.estimators.fly import fly_model, frame_fixers, split_estimators, summarise  # noqa: E402
+from zoo.estimators.fly import (  # noqa: E402
+    UNFAMILIAR_POWER,
+    fly_model,
+    frame_fixers,
+    split_estimators,
+    summarise,
+)
 from zoo.estimators.landmark_mixtures import check_params  # noqa: E402
 from zoo.estimators.navigation import error_summary  # noqa: E402
 from zoo.runtime import DensityModel  # noqa: E402
@@ -109,6 +115,11 @@ def pooled(per_seed: list[dict], name: str, best_fix: float, best_filter: float)
         },
         "time_ms": times,
         "non_inlier_fraction": float(np.mean([m["non_inlier_fraction"] for m in models])),
+        "unfamiliar_fraction": (
+            None
+            if any(m.get("unfamiliar_fraction") is None for m in models)
+            else float(np.mean([m["unfamiliar_fraction"]["mean"] for m in models]))
+        ),
         "other_fixes": {
             other: {
                 **error_summary(
@@ -374,7 +385,7 @@ def stress(args, console) -> None:
     moon_map(Path("flights/stress"))
     folders = args.models or [folder for folder in STRESS_MODELS if folder.is_dir()]
     models = load_models(folders)
-    settings = FilterSettings(particles=args.particles)
+    settings = FilterSettings(particles=args.particles, unfamiliar_power=args.unfamiliar_power)
     flights, targets = {}, []
     for path in recipes:
         recipe = load_flight_recipe(path)
@@ -535,6 +546,12 @@ def main() -> None:
     )
     parser.add_argument("--particles", type=int, default=1000)
     parser.add_argument(
+        "--unfamiliar-power",
+        type=float,
+        default=UNFAMILIAR_POWER,
+        help="the power of landmarks beyond a model's unfamiliarity threshold (1: none)",
+    )
+    parser.add_argument(
         "--estimator",
         action="append",
         default=[],
@@ -560,7 +577,7 @@ def main() -> None:
         if folder.is_dir()
     ]
     models = load_models(folders)
-    settings = FilterSettings(particles=args.particles)
+    settings = FilterSettings(particles=args.particles, unfamiliar_power=args.unfamiliar_power)
 
     figures = args.json.with_suffix("")
     per_seed = fly_seeds(recipe, args.seeds, models, settings, console, figures, args.estimator)

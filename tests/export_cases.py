@@ -55,8 +55,10 @@ CASES = {
     "sged-mixture": ("k2", "sged-mixture", {**SMALL, "components": 2, "background": True}),
 }
 COMMON = {"log_prob", "grid_log_prob", "set_log_prob", "encode", "encoded_set_log_prob", "sample"}
+# Every family whose density depends on its condition carries the unfamiliarity score.
+COMMON |= {"unfamiliarity", "encoded_unfamiliarity"}
 GRAPHS = {
-    "fixed-gaussian": COMMON | {"params"},
+    "fixed-gaussian": (COMMON - {"unfamiliarity", "encoded_unfamiliarity"}) | {"params"},
     "gaussian": COMMON | {"params"},
     "gmm": COMMON | {"params"},
     "discretized": COMMON | {"bin_probs"},

@@ -41,7 +41,7 @@ def test_graphs_manifest_and_metadata(exported, case):
     files = {p.name for p in result.folder.iterdir()}
     graphs = {*GRAPHS[family], *(f"{g}.onnx" for g in GRAPHS[family])}
     assert files == {"manifest.json", "weights.bin", *graphs}
-    assert manifest["format"] == "aleatoric-zoo/export/2"
+    assert manifest["format"] == "aleatoric-zoo/export/3"
     for name, entry in manifest["graphs"].items():
         path = result.folder / entry["file"]
         assert hashlib.sha256(path.read_bytes()).hexdigest() == entry["sha256"]
@@ -92,13 +92,13 @@ def test_parity_was_measured_and_holds(exported, case):
     for name, entry in exported[case].manifest["graphs"].items():
         parity = entry["parity"]
         assert parity["ok"], (name, parity)
-        assert set(parity["probes"]) == {
-            "random-1",
-            "random-1000",
-            "out-of-bounds-1",
-            "out-of-bounds-1000",
-            "test-data",
-        }
+        # The score's graphs are judged against numpy on validation rows and rows far away.
+        score = name in ("unfamiliarity", "encoded_unfamiliarity")
+        assert set(parity["probes"]) == (
+            {"val-1", "val-1000", "far-1000"}
+            if score
+            else {"random-1", "random-1000", "out-of-bounds-1", "out-of-bounds-1000", "test-data"}
+        )
         # Tiny models are well conditioned: the plain float32 difference is small too.
         assert parity["max_abs_diff_below_10"] <= TOLERANCE, (name, parity)
 

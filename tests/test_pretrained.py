@@ -10,7 +10,7 @@ import sys
 import pytest
 
 from zoo.cli import DEMO_MODELS
-from zoo.registry.index import INDEX, SHIPPED, read_index
+from zoo.registry.index import INDEX, SHIPPED, read_index, version_key
 
 BUDGET = 30e6
 r"""Bytes the shipped models may take in git, all together."""
@@ -122,3 +122,24 @@ def test_a_shipped_trn_model_trained_short_of_the_search_radius_says_so(index):
     assert "gmm.trn-synthetic" in short and "gmm.trn-loop" not in short
     table = registry_table(*registry_catalogue(str(SHIPPED)))
     assert "offsets ±4 px: trained on true offsets within ±4 px" in table.caption
+
+
+def test_every_shipped_models_newest_version_judges_its_conditions(index):
+    # The newest version of every model whose density depends on its condition carries the
+    # unfamiliarity score, with its threshold, its AUROCs in the card for the TRN models;
+    # a fixed Gaussian says it has none.
+    for name, versions in index["models"].items():
+        newest = max(versions, key=version_key)
+        folder = SHIPPED / name / newest
+        manifest = json.loads((folder / "manifest.json").read_text())
+        assert manifest["format"] == "aleatoric-zoo/export/3", name
+        card = (folder / "README.md").read_text()
+        assert "## Unfamiliarity" in card, name
+        if manifest["family"] == "fixed-gaussian":
+            assert manifest["unfamiliarity"] is None and "unfamiliarity" not in manifest["graphs"]
+            continue
+        entry = manifest["unfamiliarity"]
+        assert entry["threshold"] == entry["quantiles"]["val"]["q99"], name
+        assert {"unfamiliarity", "encoded_unfamiliarity"} <= set(manifest["graphs"]), name
+        if manifest["dataset"].get("geometry"):
+            assert "photographs" in versions[newest]["card"]["unfamiliarity_auroc"], name

@@ -206,20 +206,39 @@ def eval_command(
 
 @app.command("export")
 def export_command(
-    run: Annotated[Path, typer.Argument(help="A run folder written by zoo train.")],
+    run: Annotated[
+        Path,
+        typer.Argument(
+            help="A run folder written by zoo train, or an export folder of an earlier format "
+            "to bring up to this one (it gains the unfamiliarity score)."
+        ),
+    ],
     onnx: Annotated[
         bool, typer.Option("--onnx", help="ONNX graphs, test data and a manifest.")
     ] = False,
-    out: Annotated[Path | None, typer.Option(help="Export folder [export/<model-id>].")] = None,
+    out: Annotated[
+        Path | None,
+        typer.Option(help="Export folder [export/<model-id>; an export folder: itself]."),
+    ] = None,
+    root: Annotated[
+        Path, typer.Option(help="Folder of built datasets, for an export folder's own.")
+    ] = Path("datasets"),
 ) -> None:
     r"""Export a trained run to ONNX graphs that zoo.runtime runs without torch."""
     if not onnx:
         raise InputError("say which format to export: --onnx (the only one)")
     from zoo.export import export_run, parity_table
 
-    result = export_run(run, out=out)
+    if (run / "manifest.json").is_file():
+        from zoo.export.upgrade import upgrade_export
+
+        result = upgrade_export(run, out=out, root=root)
+    else:
+        result = export_run(run, out=out)
     console.print(parity_table(result.manifest))
-    if result.manifest["condition_range"] is None:
+    if result.manifest["family"] != "fixed-gaussian" and result.manifest["unfamiliarity"] is None:
+        console.print("the run's dataset is not in place: the export has no unfamiliarity score")
+    if result.manifest.get("condition_range") is None:
         dataset = result.manifest["dataset"].get("identifier", "the run's dataset")
         console.print(
             f"{dataset} is not where the run was trained: the export records no range of "
@@ -317,6 +336,13 @@ def fly_command(
             "(0: independent landmarks)."
         ),
     ] = 0.02,
+    unfamiliar_power: Annotated[
+        float | None,
+        typer.Option(
+            help="The power, in (0, 1], of each landmark beyond the model's unfamiliarity "
+            "threshold (1: none tempered) [FilterSettings' default]."
+        ),
+    ] = None,
 ) -> None:
     r"""Fly every model in the loop of a simulated TRN flight, with dead reckoning beside."""
     from zoo.estimators import FilterSettings, flight_table, fly
@@ -327,6 +353,7 @@ def fly_command(
         seed=seed,
         components=components,
         frame_error=frame_error,
+        **({} if unfamiliar_power is None else {"unfamiliar_power": unfamiliar_power}),
     )
     results = fly(flight, model, out=out, settings=settings, estimators=estimator or ())
     console.print(flight_table(results))

@@ -79,6 +79,13 @@ r"""How close a landmark's own position fix must lie to the frame's fix to suppo
 REACQUIRED_PX = 1.0
 r"""The filter error within which a filter has re-acquired after a textureless stretch."""
 
+UNFAMILIAR_POWER = 0.5
+r"""The power :math:`\beta` of landmarks beyond the model's unfamiliarity threshold
+(:class:`~zoo.estimators.LandmarkLikelihood`); 1 tempers none. Half: on the benchmark flight
+(seeds 7374-7376) the shipped loop gmm's filter CEP50 is 0.0309 px with it and 0.0310 without,
+its coverage 90.8% both; on the stress suite coverage moves by at most a point and CEP50 by at
+most 3.4% either way (``benchmarks/flight.py --unfamiliar-power``)."""
+
 
 @dataclass(frozen=True)
 class FilterSettings:
@@ -114,6 +121,11 @@ class FilterSettings:
             (:mod:`zoo.estimators.frame_error`); 0 for independent landmarks. 0.02 px was
             chosen on the benchmark recipe's own seed (7373, which the benchmark's seeds leave
             out) as the value at which the gmm's Gaussian-sum filter has a mean NEES of 2.
+        unfamiliar_power: The power :math:`\beta \in (0, 1]` of each landmark whose surface
+            the model finds unfamiliar (beyond its export's unfamiliarity threshold): the
+            particle filter and the fix raise its density to :math:`\beta`, the Gaussian
+            filters divide its Gaussians' covariances by :math:`\beta`; 1 tempers none
+            (:data:`UNFAMILIAR_POWER`).
     """
 
     particles: int = 1000
@@ -127,6 +139,7 @@ class FilterSettings:
     seed: int = 0
     components: int = 8
     frame_error: float = 0.02
+    unfamiliar_power: float = UNFAMILIAR_POWER
 
     def __post_init__(self) -> None:
         if self.particles < 10:
@@ -148,6 +161,10 @@ class FilterSettings:
             raise InputError(
                 f"the frame's shared error must be at least 0 px, got {self.frame_error}"
             )
+        if not 0 < self.unfamiliar_power <= 1:
+            raise InputError(
+                f"the unfamiliar landmarks' power must be in (0, 1], got {self.unfamiliar_power}"
+            )
         if self.reacquire_support < 1:
             raise InputError(
                 f"the re-acquisition support must be at least 1, got {self.reacquire_support}"
@@ -162,8 +179,10 @@ class FlightRun:
     calls, of the filter's update (prediction, proposal and update) and of the fix, whether
     the filter resampled, and the posterior probability that it had lost track
     (:attr:`FilterSettings.lost_probability`; above 1/2, the frame re-acquired from its fix);
-    and by name the positions and milliseconds of the other per-frame fixes flown. A frame
-    without landmarks keeps the prediction as every estimate."""
+    the fraction of the frame's landmarks beyond the model's unfamiliarity threshold (NaN for
+    a model without the score); and by name the positions and milliseconds of the other
+    per-frame fixes flown. A frame without landmarks keeps the prediction as every
+    estimate."""
 
     prediction: np.ndarray
     filter_estimate: np.ndarray
@@ -177,6 +196,7 @@ class FlightRun:
     fix_ms: np.ndarray
     resampled: np.ndarray
     lost_mass: np.ndarray
+    unfamiliar: np.ndarray
     other_fixes: dict[str, np.ndarray] = field(default_factory=dict)
     other_fix_ms: dict[str, np.ndarray] = field(default_factory=dict)
 
@@ -377,6 +397,10 @@ class _GaussianLoop(_Loop):
         mixtures = landmark_mixtures(
             self.model, observation.conditions, observation.landmarks, observation.matches
         )
+        if frame_likelihood.unfamiliar is not None:
+            mixtures = mixtures.tempered(
+                frame_likelihood.unfamiliar, self.settings.unfamiliar_power
+            )
         seconds = time.perf_counter() - started
         settings = self.settings
         if self.kind == "ekf":
@@ -419,7 +443,7 @@ def fly_model(
         InputError: An estimator that does not exist or does not suit the model, or a
             filter of :data:`FILTERS` for a model without a ``params`` graph.
     """
-    likelihood = LandmarkLikelihood(model)
+    likelihood = LandmarkLikelihood(model, settings.unfamiliar_power)
     fixers = frame_fixers(model, estimators)
     likelihood.check_surfaces()
     if filter == "particle":
@@ -442,6 +466,7 @@ def fly_model(
         fix_ms=np.zeros(frames),
         resampled=np.zeros(frames, dtype=bool),
         lost_mass=np.zeros(frames),
+        unfamiliar=np.full(frames, np.nan),
         other_fixes={name: np.zeros((frames, 2)) for name in fixers},
         other_fix_ms={name: np.zeros(frames) for name in fixers},
     )
@@ -470,6 +495,7 @@ def fly_model(
             update = loop.update(observation, frame_likelihood, fix)
             finished = time.perf_counter()
             run.resampled[frame], run.lost_mass[frame] = update.resampled, update.lost_mass
+            run.unfamiliar[frame] = frame_likelihood.unfamiliar_fraction
             run.encode_ms[frame] = (encoded - started) * 1e3
             run.fix_ms[frame] = (fixed - encoded) * 1e3
             run.update_ms[frame] = (predicting + finished - fixed) * 1e3
@@ -483,6 +509,19 @@ def fly_model(
         if advance is not None:
             advance()
     return run
+
+
+def _fraction(values: np.ndarray) -> dict[str, float] | None:
+    r"""The mean and largest per-frame fraction of unfamiliar landmarks, over the frames
+    with landmarks; ``None`` for a model without the score."""
+    seen = values[np.isfinite(values)]
+    if not seen.size:
+        return None
+    return {
+        "mean": float(seen.mean()),
+        "max": float(seen.max()),
+        "frames_any": int((seen > 0).sum()),
+    }
 
 
 def _times(values: np.ndarray) -> dict[str, float]:
@@ -563,6 +602,7 @@ def summarise(
                 for other, position in run.other_fixes.items()
             },
             "landmarks_per_frame": float(run.landmarks.mean()),
+            "unfamiliar_fraction": _fraction(run.unfamiliar),
             "non_inlier_fraction": float(run.non_inliers.sum() / max(run.landmarks.sum(), 1)),
             "series": {
                 "fix_error": fix.round(4).tolist(),
@@ -570,6 +610,9 @@ def summarise(
                 "filter_estimate": run.filter_estimate.round(3).tolist(),
                 "window_offset": offsets.round(4).tolist(),
                 "inliers": inliers.tolist(),
+                "unfamiliar": [
+                    None if np.isnan(v) else round(float(v), 4) for v in run.unfamiliar
+                ],
             },
         }
     return {
@@ -719,7 +762,16 @@ def flight_table(results: dict[str, Any]) -> Any:
     from rich.table import Table
 
     table = Table(title=f"{results['flight']}: {results['frames']} frames, errors in px")
-    columns = ("model", "fix CEP50", "filter CEP50", "filter p90", "lost", "95% cover", "ms")
+    columns = (
+        "model",
+        "fix CEP50",
+        "filter CEP50",
+        "filter p90",
+        "lost",
+        "95% cover",
+        "unfamiliar",
+        "ms",
+    )
     for column in columns:
         justify = "left" if column == "model" else "right"
         table.add_column(column, justify=justify, no_wrap=column == "model")
@@ -732,11 +784,14 @@ def flight_table(results: dict[str, Any]) -> Any:
             f"{filtered['p90']:.3f}",
             str(filtered["lost_episodes"]),
             f"{filtered['coverage_95']:.0%}",
+            ""
+            if model["unfamiliar_fraction"] is None
+            else f"{model['unfamiliar_fraction']['mean']:.0%}",
             f"{model['time_ms']['frame']['median']:.1f}",
         )
         for other, fixed in model["other_fixes"].items():
             time_ms = f"{fixed['time_ms']['median']:.1f}"
-            table.add_row(f"{name} · {other}", f"{fixed['cep50']:.3f}", *[""] * 4, time_ms)
+            table.add_row(f"{name} · {other}", f"{fixed['cep50']:.3f}", *[""] * 5, time_ms)
     dead = results["dead_reckoning"]
-    table.add_row("dead reckoning", "", f"{dead['cep50']:.2f}", f"{dead['p90']:.2f}", "", "", "")
+    table.add_row("dead reckoning", "", f"{dead['cep50']:.2f}", f"{dead['p90']:.2f}", *[""] * 4)
     return table

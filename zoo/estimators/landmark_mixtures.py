@@ -21,7 +21,7 @@ References:
 
 __all__ = ["PARAMS_FAMILIES", "LandmarkMixtures", "check_params", "landmark_mixtures"]
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.special import ndtr
@@ -60,6 +60,18 @@ class LandmarkMixtures:
 
     def __len__(self) -> int:
         return len(self.weight)
+
+    def tempered(self, unfamiliar: np.ndarray, power: float) -> "LandmarkMixtures":
+        r"""The mixtures with the landmarks ``unfamiliar`` :math:`(L,)` tempered by ``power``
+        :math:`eta \in (0, 1]`: each of their Gaussians' covariances divided by
+        :math:`eta`, as :math:`\mathcal{N}(\cdot; \mu, \Sigma)^eta \propto
+        \mathcal{N}(\cdot; \mu, \Sigma / eta)` (the particle filter's
+        :class:`~zoo.estimators.FrameLikelihood` raises the density itself to
+        :math:`eta`)."""
+        if power == 1.0 or not unfamiliar.any():
+            return self
+        scale = np.where(unfamiliar, 1.0 / power, 1.0)[:, None, None, None]
+        return replace(self, covariance=self.covariance * scale)
 
     def background_density(
         self, landmark: int, means: np.ndarray, covariances: np.ndarray

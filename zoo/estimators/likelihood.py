@@ -42,9 +42,16 @@ class LandmarkLikelihood:
     ``encoded_set_log_prob`` call per set. A flow is scored by its log density, never by
     sampling.
 
+    Landmarks the model finds unfamiliar (an unfamiliarity score beyond the export's
+    threshold, :meth:`zoo.runtime.DensityModel.unfamiliarity`) are tempered: their log
+    density is multiplied by ``unfamiliar_power`` :math:`\beta`, so that a surface unlike
+    the training data's weighs less than one the density knows. A model without the score (a
+    fixed Gaussian, an export of an earlier format) tempers nothing.
+
     Arguments:
         model: An exported density of :math:`K = 2` pixel residuals, with ``encode`` and
             ``encoded_set_log_prob`` graphs.
+        unfamiliar_power: :math:`\beta \in (0, 1]`; 1 tempers nothing.
 
     Raises:
         InputError: The model's residuals are not two-dimensional, or it lacks those graphs
@@ -56,13 +63,26 @@ class LandmarkLikelihood:
         >>> frame(particles)  # (N,)  # doctest: +SKIP
     """
 
-    def __init__(self, model: DensityModel) -> None:
+    def __init__(self, model: DensityModel, unfamiliar_power: float = 1.0) -> None:
         if model.K != K:
             raise InputError(
                 f"{model.model_id} models K = {model.K} residuals; landmark matches have K = 2"
             )
+        if not 0 < unfamiliar_power <= 1:
+            raise InputError(
+                f"the unfamiliar landmarks' power must be in (0, 1], got {unfamiliar_power}"
+            )
         require_encoded(model)
         self.model = model
+        self.unfamiliar_power = unfamiliar_power
+        self.judges = "encoded_unfamiliarity" in model.graphs
+
+    def unfamiliar(self, features: np.ndarray) -> np.ndarray | None:
+        r"""Which encoded surfaces :math:`(L, F)` lie beyond the model's unfamiliarity
+        threshold :math:`(L,)`; ``None`` for a model without the score."""
+        if not self.judges:
+            return None
+        return self.model.encoded_unfamiliarity(features) > self.model.unfamiliarity_threshold
 
     @property
     def condition_size(self) -> int:
@@ -109,7 +129,8 @@ class LandmarkLikelihood:
             landmarks: Map positions :math:`(L, 2)`.
             matches: Matched image locations :math:`(L, 2)`.
         """
-        return FrameLikelihood(self, self.model.encode(conditions), landmarks, matches)
+        features = self.model.encode(conditions)
+        return FrameLikelihood(self, features, landmarks, matches, self.unfamiliar(features))
 
 
 class FrameLikelihood:
@@ -123,6 +144,7 @@ class FrameLikelihood:
         features: The encoded surfaces :math:`(L, F)`.
         landmarks: Map positions :math:`(L, 2)`.
         matches: Matched image locations :math:`(L, 2)`.
+        unfamiliar: Which landmarks are tempered :math:`(L,)`; ``None`` for none.
     """
 
     def __init__(
@@ -131,9 +153,23 @@ class FrameLikelihood:
         features: np.ndarray,
         landmarks: np.ndarray,
         matches: np.ndarray,
+        unfamiliar: np.ndarray | None = None,
     ) -> None:
         self.likelihood, self.features = likelihood, features
         self.landmarks, self.matches = landmarks, matches
+        self.unfamiliar = unfamiliar
+        power = likelihood.unfamiliar_power
+        self.weights = (
+            None
+            if unfamiliar is None or power == 1.0 or not unfamiliar.any()
+            else np.where(unfamiliar, power, 1.0)
+        )
+
+    @property
+    def unfamiliar_fraction(self) -> float:
+        r"""The fraction of the frame's landmarks beyond the unfamiliarity threshold; NaN for
+        a model without the score."""
+        return float("nan") if self.unfamiliar is None else float(self.unfamiliar.mean())
 
     def per_landmark(self, hypotheses: np.ndarray) -> np.ndarray:
         r"""Each landmark's log likelihood :math:`\log p(\epsilon_l(h) \mid x_l)` :math:`(L, N)`
@@ -146,9 +182,10 @@ class FrameLikelihood:
         :math:`(N, 2)`.
 
         A landmark whose density is zero under every hypothesis (a bounded family's residual
-        beyond its bounds everywhere) is left out (:func:`informative_sum`).
+        beyond its bounds everywhere) is left out (:func:`informative_sum`); an unfamiliar
+        one's log density is multiplied by the likelihood's ``unfamiliar_power``.
         """
-        return informative_sum(self.per_landmark(hypotheses))
+        return informative_sum(self.per_landmark(hypotheses), self.weights)
 
 
 def require_encoded(model: DensityModel) -> None:
@@ -166,9 +203,13 @@ def require_encoded(model: DensityModel) -> None:
         )
 
 
-def informative_sum(terms: np.ndarray) -> np.ndarray:
+def informative_sum(terms: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
     r"""The sum over landmarks of log likelihoods ``terms`` :math:`(L, N)`, float64
-    :math:`(N,)`, leaving out each landmark whose density is zero under all :math:`N`
-    hypotheses: it says nothing about where the camera is, and would rule out every one."""
+    :math:`(N,)`, each weighted by ``weights`` :math:`(L,)` if given, leaving out each
+    landmark whose density is zero under all :math:`N` hypotheses: it says nothing about
+    where the camera is, and would rule out every one."""
     informative = np.isfinite(terms).any(axis=1)
-    return terms[informative].sum(axis=0, dtype=np.float64)
+    if weights is None:
+        return terms[informative].sum(axis=0, dtype=np.float64)
+    kept = terms[informative].astype(np.float64)
+    return (kept * weights[informative, None]).sum(axis=0)

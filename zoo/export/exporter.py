@@ -46,6 +46,7 @@ from zoo.export.parity import (
     summarise,
 )
 from zoo.export.test_data import TEST_DATA, read_test_data, write_test_data
+from zoo.export.unfamiliarity import export_score
 from zoo.export.weights import WEIGHTS, share_weights
 from zoo.export.wrappers import GraphSpec, graph_specs
 from zoo.core.files import sha256_file, write_json
@@ -150,17 +151,24 @@ def _probe(
     return comparison, expected
 
 
-def condition_range(config: dict[str, Any], image: bool) -> dict[str, Any] | None:
-    r"""The range of the run's training conditions (:mod:`zoo.runtime.condition_range`), read shard
-    by shard from its dataset; ``None`` where that dataset is no longer where it was trained,
-    or is another build of it."""
+def training_data(config: dict[str, Any]) -> Path | None:
+    r"""The folder of the run's dataset; ``None`` where it is no longer where the run was
+    trained, or is another build of it."""
     dataset = config.get("dataset", {})
     folder = dataset.get("folder")
     if folder is None or not (Path(folder) / "manifest.json").is_file():
         return None
     if sha256_file(Path(folder) / "manifest.json") != dataset.get("manifest_sha256"):
         return None
-    split = Dataset.open(Path(folder), verify=False).split("train")
+    return Path(folder)
+
+
+def condition_range(folder: Path | None, image: bool) -> dict[str, Any] | None:
+    r"""The range of the training conditions of dataset ``folder``
+    (:mod:`zoo.runtime.condition_range`), read shard by shard; ``None`` without a folder."""
+    if folder is None:
+        return None
+    split = Dataset.open(folder, verify=False).split("train")
     try:
         batches = (batch["condition"] for batch in split.batches())
         return ConditionRange.from_batches(batches, image).to_json()
@@ -251,8 +259,11 @@ def export_run(run: Path, out: Path | None = None) -> ExportResult:
     Returns:
         The export folder and its manifest.
 
-    The manifest records the range of the training conditions where the run's dataset is
-    still in place (:func:`condition_range`), for the runtime to flag conditions beyond it.
+    Where the run's dataset is still in place, the manifest records the range of the
+    training conditions (:func:`condition_range`), for the runtime to flag conditions beyond
+    it, and the export gains the unfamiliarity score fitted to them
+    (:mod:`zoo.export.unfamiliarity`), except for the fixed Gaussian, whose density does not
+    depend on its condition.
 
     Raises:
         InputError: ``run`` is not a trained run folder, or ``out`` exists and is not an
@@ -264,17 +275,25 @@ def export_run(run: Path, out: Path | None = None) -> ExportResult:
     model = load_model(run)
     out = Path(out) if out is not None else Path("export") / config["model_id"]
     entry = model_entry(model, config, run, sha256_file(run / MODEL), OPSET)
-    entry["condition_range"] = condition_range(config, model.spec.is_image)
+    data = training_data(config)
+    entry["condition_range"] = condition_range(data, model.spec.is_image)
     # The float64 twin is the reference that parity judges both float32 evaluations by.
     references = {spec.name: spec for spec in graph_specs(copy.deepcopy(model).double())}
     # The claim sits beside the folder, which is replaced whole and is a hub repository.
     with claim(out.parent, "zoo export", name=f"{CLAIM}-{out.name}"):
-        return _export(model, config, out, entry, references)
+        return _export(model, data, out, entry, references)
+
+
+def feature_widths(model: DensityModel) -> list[int]:
+    r"""The widths of the features ``encode`` gives side by side: each member's for an
+    ensemble, else the model's."""
+    members = getattr(model, "members", None)
+    return [member.features for member in members] if members else [model.features]
 
 
 def _export(
     model: DensityModel,
-    config: dict[str, Any],
+    data: Path | None,
     out: Path,
     entry: dict[str, Any],
     references: dict[str, GraphSpec],
@@ -285,6 +304,13 @@ def _export(
             spec.name: _export_graph(model, spec, references[spec.name], partial, entry)
             for spec in graph_specs(model)
         }
+        # A density that ignores its condition has no condition to judge.
+        entry["unfamiliarity"] = None
+        if data is not None and model.family != "fixed-gaussian":
+            score_graphs, entry["unfamiliarity"] = export_score(
+                partial, entry, feature_widths(model), data
+            )
+            graphs.update(score_graphs)
         manifest = {**entry, "weights": _share(partial, graphs), "graphs": graphs}
         write_json(partial / MANIFEST, manifest)
         _install(partial, out)

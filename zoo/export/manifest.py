@@ -29,7 +29,6 @@ from zoo.models import DensityModel
 from zoo.runtime.model import EXPORT_FORMAT, MANIFEST
 
 
-
 def _version(package: str) -> str | None:
     try:
         return version(package)

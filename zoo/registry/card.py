@@ -286,7 +286,9 @@ def model_card(run: Path, export: Path | None = None) -> str:
         lines += ["", "## Export", "", f"ONNX opset {manifest['opset']}, `zoo.runtime`:", ""]
         lines += ["| graph | sha256 | parity |", "| --- | --- | --- |"]
         for entry in manifest["graphs"].values():
-            parity = "reproduces torch" if entry.get("parity", {}).get("ok") else "unchecked"
+            parity = entry.get("parity", {})
+            reference = parity.get("criterion", {}).get("reference", "torch").split()[-1]
+            parity = f"reproduces {reference}" if parity.get("ok") else "unchecked"
             lines.append(f"| `{entry['file']}` | `{entry['sha256'][:16]}…` | {parity} |")
         if bench is not None:
             lines += [
@@ -306,7 +308,86 @@ def model_card(run: Path, export: Path | None = None) -> str:
                     f"| `{row['graph']}` | {latency:.1f} | "
                     + (f"{rate:,.0f} |" if rate is not None else "|")
                 )
+        lines += unfamiliarity_section(manifest)
     return "\n".join(lines) + "\n"
+
+
+UNFAMILIARITY_HEADING = "## Unfamiliarity"
+
+
+AUROC_TESTS = {
+    "held_out": "held-out terrain: water, by a twin trained without it",
+    "photographs": "photographs against procedural maps",
+    "offsets": "true offsets beyond 4 px against within",
+}
+r"""The tests of ``benchmarks/unfamiliarity.py`` a card gives the AUROC of, by key."""
+
+
+def unfamiliarity_section(
+    manifest: dict[str, Any], auroc: dict[str, float] | None = None
+) -> list[str]:
+    r"""The card's lines on the export's unfamiliarity score: what it is, its quantiles on the
+    training and validation rows and its threshold, and ``auroc``, the AUROCs
+    ``benchmarks/unfamiliarity.py`` measured, by :data:`AUROC_TESTS` key; or why there is
+    none."""
+    lines = ["", UNFAMILIARITY_HEADING, ""]
+    entry = manifest.get("unfamiliarity")
+    if entry is None:
+        reason = (
+            "its density does not depend on its condition, so there is nothing to judge"
+            if manifest["family"] == "fixed-gaussian"
+            else "the export was made without its training data in place"
+        )
+        return [*lines, f"No unfamiliarity score: {reason}."]
+    members = entry["members"]
+    mixture = members[0]
+    val, train = entry["quantiles"]["val"], entry["quantiles"]["train"]
+    lines += [
+        f"`DensityModel.unfamiliarity(x)` (graph `unfamiliarity.onnx`) scores how unlike the "
+        f"training conditions a condition is: the negative log density of its encoder's "
+        f"{mixture['dimensions']} standardised features under "
+        + (
+            "a Gaussian (their Mahalanobis distance, up to a constant)"
+            if mixture["components"] == 1
+            else f"a {mixture['components']}-component Gaussian mixture"
+        )
+        + f" fitted to {entry['rows']['train']:,} training rows"
+        + (f", averaged over the {len(members)} members" if len(members) > 1 else "")
+        + f". A condition is unfamiliar beyond {entry['threshold']:.4g}, the "
+        f"{entry['threshold_quantile']} of {entry['rows']['val']:,} validation rows.",
+        "",
+        "| rows | q50 | q90 | q99 | q99.9 |",
+        "| --- | ---: | ---: | ---: | ---: |",
+    ]
+    for name, q in (("train", train), ("val", val)):
+        lines.append(
+            f"| {name} | "
+            + " | ".join(f"{q[k]:.4g}" for k in ("q50", "q90", "q99", "q99.9"))
+            + " |"
+        )
+    if auroc:
+        lines += [
+            "",
+            "`benchmarks/unfamiliarity.py`, AUROC of the score (1: every unfamiliar row above "
+            "every familiar one; 0.5: chance):",
+            "",
+            "| test | AUROC |",
+            "| --- | ---: |",
+            *(f"| {AUROC_TESTS[key]} | {value:.3f} |" for key, value in auroc.items()),
+        ]
+    return lines
+
+
+def replace_unfamiliarity_section(
+    card: str, manifest: dict[str, Any], auroc: dict[str, float] | None = None
+) -> str:
+    r"""``card`` with its unfamiliarity section replaced by :func:`unfamiliarity_section`'s
+    (added at the end where it has none)."""
+    head, _, tail = card.partition(f"\n{UNFAMILIARITY_HEADING}\n")
+    rest = tail.partition("\n## ")
+    following = f"\n## {rest[2]}" if rest[1] else ""
+    section = "\n".join(unfamiliarity_section(manifest, auroc)[1:])
+    return head.rstrip("\n") + "\n\n" + section + "\n" + following
 
 
 def write_model_card(run: Path, export: Path | None = None, out: Path | None = None) -> list[Path]:

@@ -20,17 +20,23 @@ from pathlib import Path
 from typing import Any
 
 from zoo.errors import InputError
+from zoo.registry.card import AUROC_TESTS
 from zoo.runtime.model import MANIFEST, check_manifest
 from zoo.trn import training_offsets_caveat
 
 # The NLL entry of a card's model-index, as zoo.registry.card writes it.
 _NLL = re.compile(r"\{type: nll, value: ([^,]+),")
+_AUROC = {
+    key: re.compile(rf"^\| {re.escape(test)} \| ([0-9.]+) \|$", re.MULTILINE)
+    for key, test in AUROC_TESTS.items()
+}
 
 
 def describe_export(folder: Path) -> dict[str, Any] | None:
-    r"""One export folder's line: model, family, dataset, shapes, test NLL (from its card),
-    batch-1 ``log_prob`` latency (from its bench), and the caveat of a TRN model trained on
-    offsets short of its search radius; ``None`` if it is not an export folder."""
+    r"""One export folder's line: model, family, dataset, shapes, test NLL and the
+    unfamiliarity score's AUROCs (from its card), batch-1 ``log_prob`` latency (from its
+    bench), and the caveat of a TRN model trained on offsets short of its search radius;
+    ``None`` if it is not an export folder."""
     try:
         manifest = json.loads((folder / MANIFEST).read_text())
         check_manifest(manifest)
@@ -48,12 +54,18 @@ def describe_export(folder: Path) -> dict[str, Any] | None:
         "log_prob_us": None,
         "max_offset": geometry.get("max_offset"),
         "caveat": training_offsets_caveat(geometry),
+        "unfamiliarity_auroc": None,
     }
     try:
-        found = _NLL.search((folder / "README.md").read_text())
-        row["nll"] = float(found.group(1)) if found else None
+        card = (folder / "README.md").read_text()
     except OSError:
-        pass
+        card = ""
+    found = _NLL.search(card)
+    row["nll"] = float(found.group(1)) if found else None
+    aurocs = {key: pattern.search(card) for key, pattern in _AUROC.items()}
+    row["unfamiliarity_auroc"] = {
+        key: float(found.group(1)) for key, found in aurocs.items() if found
+    } or None
     try:
         bench = json.loads((folder / "bench.json").read_text())
         graph = next(g for g in bench["graphs"] if g["graph"] == "log_prob")
@@ -95,6 +107,7 @@ def catalogue_table(rows: list[dict[str, Any]], root: Path) -> Any:
         "offsets",
         "test NLL",
         "log_prob µs",
+        "unfamiliar AUROC",
     )
     for column in columns:
         # Ids fold rather than end in an ellipsis: a list of models is read to find one.
@@ -111,9 +124,17 @@ def catalogue_table(rows: list[dict[str, Any]], root: Path) -> Any:
             _offsets(row),
             f"{row['nll']:.4f}" if row["nll"] is not None else "",
             f"{row['log_prob_us']:.1f}" if row["log_prob_us"] is not None else "",
+            _aurocs(row),
         )
     table.caption = _caveats(rows)
     return table
+
+
+def _aurocs(row: dict[str, Any]) -> str:
+    r"""The unfamiliarity score's AUROCs from a model's card, ``held-out 0.52, photo 0.75``."""
+    names = {"held_out": "held-out", "photographs": "photo", "offsets": "offset"}
+    found = row.get("unfamiliarity_auroc") or {}
+    return ", ".join(f"{names[key]} {value:.2f}" for key, value in found.items())
 
 
 def _offsets(row: dict[str, Any]) -> str:
@@ -176,7 +197,7 @@ def registry_table(where: str, rows: list[dict[str, Any]]) -> Any:
     table = Table(title=f"{len(rows)} models in {where}")
     # A name is read to be typed: whole on one line, the other columns fold around it.
     table.add_column("model", no_wrap=True)
-    for column in ("K", "condition", "offsets", "NLL", "µs", "MB", "cached"):
+    for column in ("K", "condition", "offsets", "NLL", "µs", "AUROC", "MB", "cached"):
         numeric = column in ("K", "NLL", "µs", "MB")
         table.add_column(column, justify="right" if numeric else "left", overflow="fold")
     for row in rows:
@@ -187,12 +208,14 @@ def registry_table(where: str, rows: list[dict[str, Any]]) -> Any:
             _offsets(row),
             f"{row['nll']:.3f}" if row.get("nll") is not None else "",
             f"{row['log_prob_us']:.0f}" if row.get("log_prob_us") is not None else "",
+            _aurocs(row),
             f"{row['bytes'] / 1e6:.1f}" if row.get("bytes") else "",
             ", ".join(row["cached"]) or "no",
         )
     legend = (
         "model: family.dataset@version; NLL: test NLL (nats) from its card; µs: batch-1 "
-        "log_prob from its bench.json"
+        "log_prob from its bench.json; AUROC: its unfamiliarity score's, from its card "
+        "(benchmarks/unfamiliarity.py: water held out, photographs, offsets beyond 4 px)"
     )
     caveats = _caveats(rows)
     table.caption = legend + (f"\n{caveats}" if caveats else "")

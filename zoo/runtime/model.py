@@ -62,10 +62,13 @@ class OutOfRangeWarning(UserWarning):
     r"""Conditions lie outside the training data: the density there is a guess."""
 
 
-EXPORT_FORMAT = "aleatoric-zoo/export/2"
-r"""The format of the exports this version writes: every graph references one copy of the
-weights, ``weights.bin`` (:mod:`zoo.export.weights`)."""
-READABLE_FORMATS = ("aleatoric-zoo/export/1", EXPORT_FORMAT)
+EXPORT_FORMAT = "aleatoric-zoo/export/3"
+r"""The format of the exports this version writes: format 2 with the unfamiliarity score
+(:mod:`zoo.export.unfamiliarity`), its graphs and its manifest entry."""
+SHARED_WEIGHTS_FORMATS = ("aleatoric-zoo/export/2", EXPORT_FORMAT)
+r"""The formats whose graphs reference one copy of the weights, ``weights.bin``
+(:mod:`zoo.export.weights`)."""
+READABLE_FORMATS = ("aleatoric-zoo/export/1", *SHARED_WEIGHTS_FORMATS)
 r"""The formats :meth:`DensityModel.load` opens: format 1's graphs each hold their weights."""
 MANIFEST = "manifest.json"
 _WEIGHT_DTYPES = ("float32", "float64", "int64", "int32", "bool")
@@ -80,12 +83,17 @@ _BOUND_GRAPHS = {
     "member_log_prob": _CONDITIONED,
     "encoded_set_log_prob": ("features", "residual"),
     "encode": ("condition",),
+    "unfamiliarity": ("condition",),
+    "encoded_unfamiliarity": ("features",),
     "params": ("condition",),
     "bin_probs": ("condition",),
 }
 r"""The graphs whose repeated small calls go through bound buffers (:mod:`zoo.runtime.binding`),
 with their inputs in the order the methods pass them."""
 _BOUND_SHAPES = 8
+_JUDGES = ("unfamiliarity",)
+r"""The graphs that score how unfamiliar a condition is: they judge conditions beyond the
+training range rather than warn of them."""
 r"""The input shapes a thread keeps bound per graph: an estimator repeats a few."""
 
 
@@ -136,8 +144,16 @@ def check_manifest(manifest: Any, where: str = MANIFEST) -> None:
                     "normal",
                 ):
                     fail(f"noise {spec!r} is neither uniform nor normal")
-    if manifest["format"] == EXPORT_FORMAT:
+    if manifest["format"] in SHARED_WEIGHTS_FORMATS:
         _check_weights(manifest, fail)
+    score = manifest.get("unfamiliarity")
+    if score is not None and (
+        not isinstance(score, dict)
+        or not isinstance(score.get("threshold"), int | float)
+        or not isinstance(score.get("quantiles"), dict)
+        or "unfamiliarity" not in graphs
+    ):
+        fail("unfamiliarity needs a threshold, quantiles and the unfamiliarity graph")
     condition_range = manifest.get("condition_range")
     if condition_range is not None:
         try:
@@ -537,6 +553,7 @@ class DensityModel:
             return None
         if (
             self.condition_range is not None
+            and graph not in _JUDGES
             and self._inputs[graph][0] == "condition"
             and (
                 self.out_of_range_policy == "raise"
@@ -587,6 +604,66 @@ class DensityModel:
         if fast is not None:
             return fast[0]
         return self._run("encode", {"condition": self._condition(x)})[0]
+
+    @property
+    def unfamiliarity_threshold(self) -> float:
+        r"""The score beyond which :meth:`unfamiliarity` calls a condition unfamiliar: the
+        validation rows' 99th percentile, as the manifest's ``unfamiliarity`` records with
+        the score's other quantiles on the training and validation rows.
+
+        Raises:
+            InputError: The export has no score (:meth:`unfamiliarity` says why).
+        """
+        return float(self._score_entry()["threshold"])
+
+    def _score_entry(self) -> dict[str, Any]:
+        entry = self.manifest.get("unfamiliarity")
+        if entry is not None:
+            return entry
+        if self.family == "fixed-gaussian":
+            raise InputError(
+                f"{self.model_id} is a fixed Gaussian, whose density does not depend on its "
+                "condition: it has no unfamiliarity score"
+            )
+        if self.manifest["format"] != EXPORT_FORMAT:
+            raise InputError(
+                f"{self.folder} is an export of format {self.manifest['format']!r}, from "
+                f"before the unfamiliarity score; re-export it: zoo export {self.folder} "
+                "--onnx --out NEW_FOLDER"
+            )
+        raise InputError(
+            f"{self.folder} was exported without its training data in place, so it has no "
+            "unfamiliarity score; export the run again with its dataset"
+        )
+
+    def unfamiliarity(self, x: Any) -> np.ndarray:
+        r"""How unlike the training conditions each condition :math:`(B, *C)` is :math:`(B,)`:
+        the negative log density of its encoder features under a Gaussian mixture fitted to
+        the training rows' (:mod:`zoo.export.unfamiliarity`). A condition is unfamiliar
+        beyond :attr:`unfamiliarity_threshold`; an ensemble's score is the mean of its
+        members'. Conditions beyond the training range are scored, not warned of.
+
+        Raises:
+            InputError: The export has no score: a fixed Gaussian, or an export of an earlier
+                format, which says how to re-export it.
+        """
+        self._score_entry()
+        fast = self._fast("unfamiliarity", x)
+        if fast is not None:
+            return fast[0]
+        x = self._array(x, "condition", self.condition_shape)
+        return self._run("unfamiliarity", {"condition": x})[0]
+
+    def encoded_unfamiliarity(self, features: Any) -> np.ndarray:
+        r""":meth:`unfamiliarity` from the features of :meth:`encode` :math:`(B, F)`: a
+        frame's surfaces encoded once are scored for their likelihood and judged."""
+        self._score_entry()
+        graph = "encoded_unfamiliarity"
+        fast = self._fast(graph, features)
+        if fast is not None:
+            return fast[0]
+        width = self._session(graph).get_inputs()[0].shape[1]
+        return self._run(graph, {"features": self._array(features, "features", (width,))})[0]
 
     def encoded_set_log_prob(self, features: Any, eps: Any) -> np.ndarray:
         r""":meth:`set_log_prob` from the features of :meth:`encode` :math:`(B, F)` and each

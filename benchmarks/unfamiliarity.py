@@ -1,0 +1,280 @@
+"""Whether the unfamiliarity score knows what a model has not seen: AUROC and histograms.
+
+Three tests, each an AUROC of `DensityModel.unfamiliarity` (higher on the unfamiliar rows):
+
+- held-out terrain: a twin of a shipped model (its family and settings) trained on its
+  dataset's recipe without water (`trn-loop-no-water`, `trn-no-water`) scores the shipped
+  model's dataset's test surfaces: water against the five terrains it saw. Beside the shipped
+  score (COMPONENTS Gaussians), the same features under mixtures of 1 (Mahalanobis), 4, 8 and
+  16 Gaussians, fitted by the library's own `fit_feature_densities`, and the out-of-range
+  excess as a baseline;
+- photographs: each shipped TRN model scores the matches of the Moon stress flight (a real
+  photograph as the map) against those of the benchmark flight (procedural terrain), windows at
+  the truth plus a filter's error as `flight_surfaces.py` places them;
+- offsets: each shipped TRN model scores surfaces drawn at true offsets beyond 4 px against
+  those within (`offset_sweep.py`'s surfaces): outside the ±4 px models' training regime.
+
+Writes benchmarks/results/unfamiliarity.json and unfamiliarity_*.png.
+
+    python benchmarks/unfamiliarity.py \
+        --held-out export/gmm.trn-loop-no-water=trn-loop@3.0.0 \
+        export/gmm.trn-no-water=trn-synthetic@1.0.0 --models pretrained/gmm.trn-loop/2.1.0 ...
+
+With `--cards`, the AUROCs go into each model's card: its export's README.md and
+cards/models/<model-id>.md.
+"""
+
+import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import sys  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import matplotlib  # noqa: E402
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from flight import moon_map  # noqa: E402
+from flight_surfaces import flight_matches  # noqa: E402
+from offset_sweep import crop, surfaces  # noqa: E402
+from rich.console import Console  # noqa: E402
+from rich.table import Table  # noqa: E402
+from sklearn.metrics import roc_auc_score  # noqa: E402
+
+from zoo.core.machine import describe_machine  # noqa: E402
+from zoo.data.dataset import Dataset  # noqa: E402
+from zoo.export.unfamiliarity import (  # noqa: E402
+    COMPONENTS,
+    encoded,
+    fit_feature_densities,
+    score,
+    strided_rows,
+)
+from zoo.registry.card import replace_unfamiliarity_section  # noqa: E402
+from zoo.runtime import DensityModel  # noqa: E402
+
+SWEEP = (1, 4, 8, 16)
+TARGETS = {"held_out_water": 0.95, "photographs": 0.90}
+RESULTS = Path("benchmarks/results")
+
+
+def scores(model: DensityModel, conditions: np.ndarray) -> np.ndarray:
+    side = model.condition_shape[0]
+    x = crop(conditions, side) if conditions.shape[-1] != side else conditions
+    return np.concatenate(
+        [model.unfamiliarity(x[i : i + 1024]) for i in range(0, len(x), 1024)]
+    ).astype(np.float64)
+
+
+def auroc(familiar: np.ndarray, unfamiliar: np.ndarray) -> float:
+    labels = np.r_[np.zeros(len(familiar)), np.ones(len(unfamiliar))]
+    return float(roc_auc_score(labels, np.r_[familiar, unfamiliar]))
+
+
+def histogram(path: Path, title: str, groups: dict, threshold: float | None) -> None:
+    figure, axes = plt.subplots(figsize=(6.4, 3.6))
+    values = np.concatenate(list(groups.values()))
+    bins = np.quantile(values, np.linspace(0, 0.995, 61))
+    for name, group in groups.items():
+        axes.hist(np.clip(group, None, bins[-1]), bins=bins, density=True, alpha=0.55, label=name)
+    if threshold is not None:
+        axes.axvline(threshold, color="k", linestyle="--", label="threshold (val q99)")
+    axes.set_xlabel("unfamiliarity score (negative log feature density)")
+    axes.set_ylabel("density")
+    axes.set_title(title, fontsize=10)
+    axes.legend(fontsize=8)
+    figure.tight_layout()
+    figure.savefig(path, dpi=110)
+    plt.close(figure)
+
+
+def held_out(twin: DensityModel, scored: str, data_root: Path, console: Console) -> dict:
+    """Water against the seen terrains on the test split of dataset `scored`, by `twin`, a
+    model trained on that dataset's recipe without water; and the mixture sweep."""
+    name, version = scored.split("@")
+    test = Dataset.open(data_root / name / version).split("test").load(labels=True)
+    water = test["terrain"] == 4
+    shipped = scores(twin, test["condition"])
+    excess = twin.out_of_range(test["condition"])
+    own_name, own_version = twin.manifest["dataset"]["identifier"].split("@")
+    own = Dataset.open(data_root / own_name / own_version).split("train")
+    try:
+        rows = strided_rows((b["condition"] for b in own.batches()), len(own))
+        train = encoded(twin.encode, rows)
+    finally:
+        own.close()
+    features = encoded(twin.encode, iter([test["condition"]]))
+    sweep = {}
+    for components in SWEEP:
+        densities = fit_feature_densities(train, [train.shape[1]], components)
+        values = score(densities, features)
+        sweep[str(components)] = auroc(values[~water], values[water])
+        console.print(
+            f"{twin.model_id} on {scored}, water held out, {components} Gaussians: "
+            f"AUROC {sweep[str(components)]:.3f}"
+        )
+    threshold = twin.unfamiliarity_threshold
+    histogram(
+        RESULTS / f"unfamiliarity_held_out_{name}.png",
+        f"{twin.model_id}: {scored} test surfaces, water never seen",
+        {"seen terrains": shipped[~water], "water (held out)": shipped[water]},
+        threshold,
+    )
+    return {
+        "twin": str(twin.folder),
+        "scored": scored,
+        "rows": {"seen": int((~water).sum()), "water": int(water.sum())},
+        "auroc": auroc(shipped[~water], shipped[water]),
+        "auroc_out_of_range_excess": auroc(excess[~water], excess[water]),
+        "auroc_by_components": sweep,
+        "flagged": {
+            "seen": float((shipped[~water] > threshold).mean()),
+            "water": float((shipped[water] > threshold).mean()),
+        },
+    }
+
+
+def photographs(models: list[DensityModel], seed: int) -> dict:
+    """The Moon flight's matches against the benchmark flight's, per model."""
+    moon_map(Path("flights/stress"))
+    procedural = flight_matches(Path("flights/benchmark.toml"), seed)["condition"]
+    photo = flight_matches(Path("flights/stress/moon.toml"), seed)["condition"]
+    results = {}
+    for model in models:
+        familiar, unfamiliar = scores(model, procedural), scores(model, photo)
+        threshold = model.unfamiliarity_threshold
+        results[model.model_id] = {
+            "rows": {"procedural": len(familiar), "photograph": len(unfamiliar)},
+            "auroc": auroc(familiar, unfamiliar),
+            "flagged": {
+                "procedural": float((familiar > threshold).mean()),
+                "photograph": float((unfamiliar > threshold).mean()),
+            },
+        }
+        name = model.model_id.replace(".", "_")
+        histogram(
+            RESULTS / f"unfamiliarity_photographs_{name}.png",
+            f"{model.model_id}: benchmark flight against the Moon photograph",
+            {"procedural map": familiar, "photograph (Moon)": unfamiliar},
+            threshold,
+        )
+    return results
+
+
+def offsets(models: list[DensityModel], frames: int, seed: int) -> dict:
+    """Surfaces at true offsets beyond 4 px against those within, per model."""
+    drawn = surfaces(frames, seed)
+    results = {}
+    for model in models:
+        by_radius = {r: scores(model, rows["condition"]) for r, rows in drawn.items()}
+        within = np.concatenate([v for r, v in by_radius.items() if r <= 4.0])
+        beyond = np.concatenate([v for r, v in by_radius.items() if r > 4.0])
+        results[model.model_id] = {
+            "auroc": auroc(within, beyond),
+            "median_by_offset": {f"{r:g}": float(np.median(v)) for r, v in by_radius.items()},
+            "threshold": model.unfamiliarity_threshold,
+        }
+    return results
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument(
+        "--held-out",
+        nargs="+",
+        required=True,
+        metavar="EXPORT=DATASET",
+        help="a model trained without water, and the dataset (name@version) whose test "
+        "surfaces it scores: the shipped model of its family on that dataset",
+    )
+    parser.add_argument("--models", type=Path, nargs="+", required=True, help="TRN exports")
+    parser.add_argument("--data-root", type=Path, default=Path("datasets"))
+    parser.add_argument("--frames", type=int, default=60, help="per offset")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--json", type=Path, default=RESULTS / "unfamiliarity.json")
+    parser.add_argument(
+        "--cards",
+        action="store_true",
+        help="write the AUROCs into each model's README.md and cards/models/<model-id>.md",
+    )
+    args = parser.parse_args()
+    console = Console(width=140)
+    held = {}
+    for pair in args.held_out:
+        folder, scored = pair.split("=")
+        twin = DensityModel.load(folder, out_of_range="ignore")
+        held[f"{twin.family}.{scored.split('@')[0]}"] = held_out(
+            twin, scored, args.data_root, console
+        )
+    models = [DensityModel.load(path, out_of_range="ignore") for path in args.models]
+    photo = photographs(models, args.seed)
+    offset = offsets(models, args.frames, args.seed)
+    table = Table(title="unfamiliarity AUROC (higher on the unfamiliar rows)")
+    for column in ("model", "test", "AUROC", "flagged familiar", "flagged unfamiliar"):
+        table.add_column(column, justify="left" if column in ("model", "test") else "right")
+    for name, row in held.items():
+        flags = row["flagged"]
+        table.add_row(
+            name,
+            "water held out (twin)",
+            f"{row['auroc']:.3f}",
+            f"{flags['seen']:.1%}",
+            f"{flags['water']:.1%}",
+        )
+    for name, row in photo.items():
+        flags = row["flagged"]
+        table.add_row(
+            name,
+            "photograph",
+            f"{row['auroc']:.3f}",
+            f"{flags['procedural']:.1%}",
+            f"{flags['photograph']:.1%}",
+        )
+    for name, row in offset.items():
+        table.add_row(name, "offset > 4 px", f"{row['auroc']:.3f}", "", "")
+    console.print(table)
+    result = {
+        "command": " ".join([Path(sys.executable).name, *sys.argv]),
+        "machine": describe_machine(),
+        "components": COMPONENTS,
+        "held_out_terrain": held,
+        "photographs": photo,
+        "offsets_beyond_4px": offset,
+        "targets": TARGETS,
+    }
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    args.json.write_text(json.dumps(result, indent=2) + "\n")
+    console.print(f"wrote {args.json}")
+    if args.cards:
+        for model in models:
+            for path in write_cards(model, held, photo, offset):
+                console.print(f"wrote {path}")
+
+
+def write_cards(model: DensityModel, held: dict, photo: dict, offset: dict) -> list[Path]:
+    """The model's AUROCs in its card's unfamiliarity section: its export's README.md and
+    cards/models/<model-id>.md. The offsets test only for a model trained within 4 px."""
+    name = model.model_id
+    aurocs = {}
+    if name in held:
+        aurocs["held_out"] = held[name]["auroc"]
+    aurocs["photographs"] = photo[name]["auroc"]
+    geometry = model.manifest["dataset"].get("geometry") or {}
+    if geometry.get("max_offset", 16.0) <= 4.0:
+        aurocs["offsets"] = offset[name]["auroc"]
+    written = []
+    for path in (model.folder / "README.md", Path("cards/models") / f"{name}.md"):
+        if path.is_file():
+            path.write_text(
+                replace_unfamiliarity_section(path.read_text(), model.manifest, aurocs)
+            )
+            written.append(path)
+    return written
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,2 @@
+B
+backgroundJ ˜e;>˜e;>˜e;>˜e;>˜e;>˜e;>˜e;>˜e;>

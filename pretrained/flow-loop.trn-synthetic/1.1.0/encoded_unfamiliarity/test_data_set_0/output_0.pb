@@ -1,0 +1,1 @@
+BunfamiliarityJ 3–5CGfÆ¯B:Ù²GÖü±B®5G°•åA÷Ú‡G

@@ -1,0 +1,1 @@
+BunfamiliarityJ 3–5CÆ=îEfÆ¯Bõ”FÖü±BÌéF°•åALLñE

@@ -1,0 +1,2 @@
+BunfamiliarityJ õTB°
+4G\G`ÁíÔNGŒÄ¦Á'*cGK..BïêgG

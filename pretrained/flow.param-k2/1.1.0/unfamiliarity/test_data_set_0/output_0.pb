@@ -1,0 +1,1 @@
+BunfamiliarityJ õTBqDG\G`ÁvÌ¾GŒÄ¦Á«sxGK..Bã5„G

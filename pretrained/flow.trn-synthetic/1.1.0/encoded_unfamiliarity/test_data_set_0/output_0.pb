@@ -1,0 +1,1 @@
+BunfamiliarityJ .òB²ß¥G“LÇBQ”ÓGø;ñBAŠ‘G:~BeŸÁG

@@ -1,0 +1,1 @@
+BunfamiliarityJ .òB|%3D“LÇB¿nDø;ñBUYFD:~Bù€D

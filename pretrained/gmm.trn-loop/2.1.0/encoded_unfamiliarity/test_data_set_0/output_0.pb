@@ -1,0 +1,1 @@
+BunfamiliarityJ ¼&"BYàÊFâ»B öÉF)mòAC.®FÙ©­B)„èF

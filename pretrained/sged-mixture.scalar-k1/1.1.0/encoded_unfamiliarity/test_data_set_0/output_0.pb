@@ -1,0 +1,1 @@
+BunfamiliarityJ J7°ÃHŒÁKÍ·±Ãj*KÕ¯ÃÒL°Kşt¯ÃÚ›”K

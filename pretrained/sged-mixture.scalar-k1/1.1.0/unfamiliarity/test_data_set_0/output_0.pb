@@ -1,0 +1,1 @@
+BunfamiliarityJ J7°ГOJ"NН·±ГKSќUХЇГ"ЇUюtЇГеnнT

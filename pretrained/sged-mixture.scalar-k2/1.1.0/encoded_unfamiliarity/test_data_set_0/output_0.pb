@@ -1,0 +1,1 @@
+BunfamiliarityJ ½ ÃÇ£Kf/¥Ãˆ`kKËK¤Ãy…¬KíÄ¢Ãù‰K

@@ -1,0 +1,1 @@
+BunfamiliarityJ ½ ÃÎ¯ñQf/¥Ã~ÃUËK¤Ãš€uPíÄ¢Ã.»|T

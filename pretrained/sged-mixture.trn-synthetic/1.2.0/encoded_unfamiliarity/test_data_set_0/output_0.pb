@@ -1,0 +1,1 @@
+BunfamiliarityJ ©]]C{G&¥B¶PGá¥ÓBœÛ5GﬂÉBÙ‡LG

@@ -1,0 +1,1 @@
+BunfamiliarityJ ©]]CJOF&´BP„zF‡´îBÚFßƒBÓ› F
