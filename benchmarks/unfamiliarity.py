@@ -14,7 +14,8 @@ Three tests, each an AUROC of `DensityModel.unfamiliarity` (higher on the unfami
 - offsets: each shipped TRN model scores surfaces drawn at true offsets beyond 4 px against
   those within (`offset_sweep.py`'s surfaces): outside the ±4 px models' training regime.
 
-Writes benchmarks/results/unfamiliarity.json and unfamiliarity_*.png.
+And the score's cost at batch 1 beside a `params` call, and per frame of 30 landmarks. Writes
+benchmarks/results/unfamiliarity.json and unfamiliarity_*.png.
 
     python benchmarks/unfamiliarity.py \
         --held-out export/gmm.trn-loop-no-water=trn-loop@3.0.0 \
@@ -29,6 +30,7 @@ import os
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import argparse  # noqa: E402
+import functools  # noqa: E402
 import json  # noqa: E402
 import sys  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -56,9 +58,16 @@ from zoo.export.unfamiliarity import (  # noqa: E402
 )
 from zoo.registry.card import replace_unfamiliarity_section  # noqa: E402
 from zoo.runtime import DensityModel  # noqa: E402
+from zoo.runtime.model import timings  # noqa: E402
 
 SWEEP = (1, 4, 8, 16)
-TARGETS = {"held_out_water": 0.95, "photographs": 0.90}
+FRAME_LANDMARKS = 30
+TARGETS = {
+    "held_out_water": 0.95,
+    "photographs": 0.90,
+    "batch1_ratio_to_params": 1.5,
+    "frame_added_ms": 2.0,
+}
 RESULTS = Path("benchmarks/results")
 
 
@@ -181,6 +190,36 @@ def offsets(models: list[DensityModel], frames: int, seed: int) -> dict:
     return results
 
 
+def costs(models: list[DensityModel]) -> dict:
+    """Median µs, one thread, of a batch-1 `unfamiliarity` beside a batch-1 `params` (`encode`
+    for a family without params), and of what a frame adds: `encoded_unfamiliarity` of
+    FRAME_LANDMARKS encoded surfaces."""
+    results = {}
+    for model in models:
+        side = model.condition_shape[0]
+        one = np.full((1, side, side), -0.5, np.float32)
+        one[0, side // 2, side // 2] = 1.0
+        frame = np.repeat(one, FRAME_LANDMARKS, axis=0)
+        features = model.encode(frame)
+        reference = "params" if "params" in model.graphs else "encode"
+        calls = {
+            reference: (getattr(model, reference), one),
+            "unfamiliarity": (model.unfamiliarity, one),
+            "frame_encoded_unfamiliarity": (model.encoded_unfamiliarity, features),
+        }
+        times = {
+            name: float(np.median(timings(functools.partial(call, argument), seconds=1.0))) * 1e6
+            for name, (call, argument) in calls.items()
+        }
+        results[model.model_id] = {
+            "median_us": times,
+            "reference": reference,
+            "ratio_to_reference": times["unfamiliarity"] / times[reference],
+            "frame_landmarks": FRAME_LANDMARKS,
+        }
+    return results
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument(
@@ -213,6 +252,7 @@ def main() -> None:
     models = [DensityModel.load(path, out_of_range="ignore") for path in args.models]
     photo = photographs(models, args.seed)
     offset = offsets(models, args.frames, args.seed)
+    cost = costs(models)
     table = Table(title="unfamiliarity AUROC (higher on the unfamiliar rows)")
     for column in ("model", "test", "AUROC", "flagged familiar", "flagged unfamiliar"):
         table.add_column(column, justify="left" if column in ("model", "test") else "right")
@@ -237,6 +277,20 @@ def main() -> None:
     for name, row in offset.items():
         table.add_row(name, "offset > 4 px", f"{row['auroc']:.3f}", "", "")
     console.print(table)
+    timing = Table(title="cost, one thread, median µs")
+    for column in ("model", "reference", "reference µs", "unfamiliarity µs", "ratio", "frame µs"):
+        timing.add_column(column, justify="left" if column in ("model", "reference") else "right")
+    for name, row in cost.items():
+        times = row["median_us"]
+        timing.add_row(
+            name,
+            row["reference"],
+            f"{times[row['reference']]:.1f}",
+            f"{times['unfamiliarity']:.1f}",
+            f"{row['ratio_to_reference']:.2f}",
+            f"{times['frame_encoded_unfamiliarity']:.1f}",
+        )
+    console.print(timing)
     result = {
         "command": " ".join([Path(sys.executable).name, *sys.argv]),
         "machine": describe_machine(),
@@ -244,6 +298,7 @@ def main() -> None:
         "held_out_terrain": held,
         "photographs": photo,
         "offsets_beyond_4px": offset,
+        "cost": cost,
         "targets": TARGETS,
     }
     args.json.parent.mkdir(parents=True, exist_ok=True)

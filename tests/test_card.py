@@ -53,7 +53,11 @@ def test_card_numbers_come_from_the_files(scored):
     assert f"- Weights: {sum(t.numel() for t in state.values()):,} in" in body
     manifest = json.loads((export / "manifest.json").read_text())
     for entry in manifest["graphs"].values():
-        assert f"| `{entry['file']}` | `{entry['sha256'][:16]}…` | reproduces torch |" in body
+        # The score's graphs are judged against its numpy evaluation, the others against torch.
+        reference = "numpy" if entry["file"].endswith("unfamiliarity.onnx") else "torch"
+        assert (
+            f"| `{entry['file']}` | `{entry['sha256'][:16]}…` | reproduces {reference} |" in body
+        )
     timings = json.loads((export / "bench.json").read_text())
     latency = timings["graphs"][0]["batch1"]["onnxruntime"]["median_us"]
     assert f"| `{timings['graphs'][0]['graph']}` | {latency:.1f} |" in body

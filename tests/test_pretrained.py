@@ -12,8 +12,10 @@ import pytest
 from zoo.cli import DEMO_MODELS
 from zoo.registry.index import INDEX, SHIPPED, read_index, version_key
 
-BUDGET = 30e6
-r"""Bytes the shipped models may take in git, all together."""
+BUDGET = 50e6
+r"""Bytes the shipped models may take in git, all together: every published version stays, so
+that a pinned name keeps loading; re-publishing every model with its unfamiliarity score took
+the total from 25 to 46 MB."""
 
 
 @pytest.fixture(scope="module")
