@@ -7,7 +7,8 @@ Three tests, each an AUROC of `DensityModel.unfamiliarity` (higher on the unfami
   model's dataset's test surfaces: water against the five terrains it saw. Beside the shipped
   score (COMPONENTS Gaussians), the same features under mixtures of 1 (Mahalanobis), 4, 8 and
   16 Gaussians, fitted by the library's own `fit_feature_densities`, and the out-of-range
-  excess as a baseline;
+  excess as a baseline; and why it misses (`why_water`: the class mix, supervised classifiers
+  as an upper bound, a Gaussian of the surfaces' summary statistics);
 - photographs: each shipped TRN model scores the matches of the Moon stress flight (a real
   photograph as the map) against those of the benchmark flight (procedural terrain), windows at
   the truth plus a filter's error as `flight_surfaces.py` places them;
@@ -58,6 +59,7 @@ from zoo.export.unfamiliarity import (  # noqa: E402
 )
 from zoo.registry.card import replace_unfamiliarity_section  # noqa: E402
 from zoo.runtime import DensityModel  # noqa: E402
+from zoo.runtime.condition_range import summary_features  # noqa: E402
 from zoo.runtime.model import timings  # noqa: E402
 
 SWEEP = (1, 4, 8, 16)
@@ -147,11 +149,99 @@ def held_out(twin: DensityModel, scored: str, data_root: Path, console: Console)
     }
 
 
-def photographs(models: list[DensityModel], seed: int) -> dict:
-    """The Moon flight's matches against the benchmark flight's, per model."""
+def summary_statistics(conditions: np.ndarray) -> np.ndarray:
+    """Each surface's mean, standard deviation and maximum (the range check's features but the
+    padding's constant minimum)."""
+    return summary_features(conditions.astype(np.float32), True)[:, [0, 1, 3]]
+
+
+def gaussian_scores(train: np.ndarray, *tests: np.ndarray) -> list[np.ndarray]:
+    """The negative log density of each test row under a Gaussian fitted to `train`."""
+    densities = fit_feature_densities(train.astype(np.float64), [train.shape[1]], 1)
+    return [score(densities, test.astype(np.float64)) for test in tests]
+
+
+def why_water(
+    twin: DensityModel, scored: str, data_root: Path, procedural: np.ndarray, photo: np.ndarray
+) -> dict:
+    """Why a density of the twin's features misses held-out water: the surfaces' class mix, the
+    score of water's outliers against the seen terrains' outliers, what a supervised classifier
+    finds (three-fold cross-validated on the test split; an upper bound no unsupervised score
+    has), and a Gaussian of the surfaces' summary statistics on water and on the photographs."""
+    from sklearn.ensemble import HistGradientBoostingClassifier
+    from sklearn.linear_model import LogisticRegression
+    from sklearn.model_selection import cross_val_predict
+
+    name, version = scored.split("@")
+    test = Dataset.open(data_root / name / version).split("test").load(labels=True)
+    water, outlier = test["terrain"] == 4, test["match_class"] == 1
+    features = encoded(twin.encode, iter([test["condition"]]))
+    shipped = score_of(twin, features)
+    standard = (features - features.mean(0)) / (features.std(0) + 1e-6)
+    pixels = test["condition"].reshape(len(water), -1)
+    classifiers = {
+        "features, logistic regression": (LogisticRegression(max_iter=2000), standard),
+        "features, gradient boosting": (HistGradientBoostingClassifier(random_state=0), features),
+        "pixels, gradient boosting": (HistGradientBoostingClassifier(random_state=0), pixels),
+    }
+    supervised = {
+        label: float(
+            roc_auc_score(
+                water, cross_val_predict(c, x, water, cv=3, method="predict_proba")[:, 1]
+            )
+        )
+        for label, (c, x) in classifiers.items()
+    }
+    own_name, own_version = twin.manifest["dataset"]["identifier"].split("@")
+    own = Dataset.open(data_root / own_name / own_version).split("train")
+    try:
+        train = np.concatenate(
+            list(strided_rows((b["condition"] for b in own.batches()), len(own)))
+        )
+    finally:
+        own.close()
+    side = twin.condition_shape[0]
+    statistics, familiar, unfamiliar = gaussian_scores(
+        summary_statistics(train),
+        summary_statistics(test["condition"]),
+        summary_statistics(crop(procedural, side)),
+        summary_statistics(crop(photo, side)),
+    )
+    return {
+        "outlier_share": {
+            "water": float(outlier[water].mean()),
+            "seen": float(outlier[~water].mean()),
+        },
+        "auroc_water_outliers_against_seen_outliers": auroc(
+            shipped[outlier & ~water], shipped[outlier & water]
+        ),
+        "supervised_auroc": supervised,
+        "summary_statistics_auroc": {
+            "water": auroc(statistics[~water], statistics[water]),
+            "photographs": auroc(familiar, unfamiliar),
+        },
+    }
+
+
+def score_of(model: DensityModel, features: np.ndarray) -> np.ndarray:
+    return np.concatenate(
+        [
+            model.encoded_unfamiliarity(features[i : i + 1024])
+            for i in range(0, len(features), 1024)
+        ]
+    ).astype(np.float64)
+
+
+def flown_surfaces(seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """The benchmark flight's matches (a procedural map) and the Moon flight's (a photograph),
+    windows at the truth plus a filter's error."""
     moon_map(Path("flights/stress"))
     procedural = flight_matches(Path("flights/benchmark.toml"), seed)["condition"]
-    photo = flight_matches(Path("flights/stress/moon.toml"), seed)["condition"]
+    return procedural, flight_matches(Path("flights/stress/moon.toml"), seed)["condition"]
+
+
+def photographs(models: list[DensityModel], procedural: np.ndarray, photo: np.ndarray) -> dict:
+    """The Moon flight's matches against the benchmark flight's, per model."""
     results = {}
     for model in models:
         familiar, unfamiliar = scores(model, procedural), scores(model, photo)
@@ -250,7 +340,14 @@ def main() -> None:
             twin, scored, args.data_root, console
         )
     models = [DensityModel.load(path, out_of_range="ignore") for path in args.models]
-    photo = photographs(models, args.seed)
+    procedural, photo_surfaces = flown_surfaces(args.seed)
+    photo = photographs(models, procedural, photo_surfaces)
+    for pair in args.held_out:
+        folder, scored = pair.split("=")
+        twin = DensityModel.load(folder, out_of_range="ignore")
+        held[f"{twin.family}.{scored.split('@')[0]}"]["why"] = why_water(
+            twin, scored, args.data_root, procedural, photo_surfaces
+        )
     offset = offsets(models, args.frames, args.seed)
     cost = costs(models)
     table = Table(title="unfamiliarity AUROC (higher on the unfamiliar rows)")

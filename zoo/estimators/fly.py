@@ -81,10 +81,11 @@ r"""The filter error within which a filter has re-acquired after a textureless s
 
 UNFAMILIAR_POWER = 0.5
 r"""The power :math:`\beta` of landmarks beyond the model's unfamiliarity threshold
-(:class:`~zoo.estimators.LandmarkLikelihood`); 1 tempers none. Half: on the benchmark flight
-(seeds 7374-7376) the shipped loop gmm's filter CEP50 is 0.0309 px with it and 0.0310 without,
-its coverage 90.8% both; on the stress suite coverage moves by at most a point and CEP50 by at
-most 3.4% either way (``benchmarks/flight.py --unfamiliar-power``)."""
+(:class:`~zoo.estimators.LandmarkLikelihood`); 1 tempers none. Measured with the shipped
+models (``benchmarks/flight.py --unfamiliar-power``, ``benchmarks/tempering.py``): on the
+benchmark flight the loop gmm's filter CEP50 is 0.0309 px at 0.5 and 0.0310 at 1, coverage
+90.8% both; on the stress suite CEP50 moves by -2.0% to +2.2% and coverage by -0.2 to +1.3
+points; 0.25, 0.1 and a lower threshold (the validation 95th percentile) do no better."""
 
 
 @dataclass(frozen=True)

@@ -131,10 +131,12 @@ def catalogue_table(rows: list[dict[str, Any]], root: Path) -> Any:
 
 
 def _aurocs(row: dict[str, Any]) -> str:
-    r"""The unfamiliarity score's AUROCs from a model's card, ``held-out 0.52, photo 0.75``."""
-    names = {"held_out": "held-out", "photographs": "photo", "offsets": "offset"}
+    r"""The unfamiliarity score's AUROCs from a model's card, held-out terrain / photographs /
+    offsets beyond 4 px, ``–`` for a test not measured: ``0.52/0.75/–``; empty without any."""
     found = row.get("unfamiliarity_auroc") or {}
-    return ", ".join(f"{names[key]} {value:.2f}" for key, value in found.items())
+    if not found:
+        return ""
+    return "/".join(f"{found[key]:.2f}" if key in found else "–" for key in AUROC_TESTS)
 
 
 def _offsets(row: dict[str, Any]) -> str:
@@ -214,8 +216,8 @@ def registry_table(where: str, rows: list[dict[str, Any]]) -> Any:
         )
     legend = (
         "model: family.dataset@version; NLL: test NLL (nats) from its card; µs: batch-1 "
-        "log_prob from its bench.json; AUROC: its unfamiliarity score's, from its card "
-        "(benchmarks/unfamiliarity.py: water held out, photographs, offsets beyond 4 px)"
+        "log_prob from its bench.json; AUROC: its unfamiliarity score's from its card, "
+        "water held out / photographs / offsets beyond 4 px (benchmarks/unfamiliarity.py)"
     )
     caveats = _caveats(rows)
     table.caption = legend + (f"\n{caveats}" if caveats else "")
