@@ -3,8 +3,8 @@ r"""The unfamiliarity score: a density of the encoder's features, fitted after t
 A conditional density is trustworthy only near the conditions it was trained on, and its
 log density cannot say where that is: a surface unlike any in training still gets a sharp,
 confident mixture. Its encoder's features can. After training, the features of the training
-conditions are standardised and a Gaussian mixture is fitted to them (scikit-learn's EM);
-the score of a condition is the negative log density of its features under that mixture,
+conditions are standardised and a Gaussian mixture is fitted to them (scikit-learn's EM; one
+Gaussian, :data:`COMPONENTS`, as measured); the score of a condition is the negative log density of its features under that mixture,
 
 .. math:: u(x) = -\log \sum_{c=1}^C w_c \, \mathcal{N}(W^\top (f(x) - \mu); m_c, \Sigma_c),
 
@@ -36,11 +36,16 @@ __all__ = [
     "MAX_DIMENSIONS",
     "THRESHOLD_QUANTILE",
     "FeatureDensity",
+    "condition_graph",
+    "encoded",
     "export_score",
     "fit_feature_densities",
+    "manifest_entry",
+    "quantiles",
     "score",
     "score_graph",
     "split_features",
+    "strided_rows",
 ]
 
 import math
@@ -74,6 +79,12 @@ _REG_COVAR = 1e-4
 r"""Added to the covariances' diagonals, in standardised units: keeps a feature that never
 varied in training (a dead unit) from a singular covariance."""
 _STD_FLOOR = 1e-6
+ENCODED_GRAPH = "encoded_unfamiliarity"
+r"""The graph of features to score."""
+CONDITION_GRAPH = "unfamiliarity"
+r"""The graph of conditions to score: ``encode`` merged with :data:`ENCODED_GRAPH`; also the
+name of both graphs' output."""
+_TEST_ROWS = 8
 
 
 @dataclass(frozen=True)
@@ -331,10 +342,6 @@ def manifest_entry(
         "threshold": val[f"q{100 * THRESHOLD_QUANTILE:g}"],
     }
 
-
-ENCODED_GRAPH = "encoded_unfamiliarity"
-CONDITION_GRAPH = "unfamiliarity"
-_TEST_ROWS = 8
 
 
 def _session(model: onnx.ModelProto) -> "ort.InferenceSession":

@@ -19,6 +19,10 @@ export records the training conditions' range, every call that takes conditions 
 and the model's ``out_of_range`` policy says what a condition beyond it gets: ``"warn"`` (once
 per model, the default), ``"raise"`` or ``"ignore"``.
 
+How unfamiliar a condition is, as the model sees it, is :meth:`DensityModel.unfamiliarity`:
+an export of format 3 carries a Gaussian of its encoder's features fitted after training
+(:mod:`zoo.export.unfamiliarity`), with the threshold beyond which a condition is unfamiliar.
+
 Example:
     >>> model = DensityModel.load("export/gmm.quickstart")  # doctest: +SKIP
     >>> model.log_prob(x, eps)  # (B, *C), (B, K) -> (B,)  # doctest: +SKIP
