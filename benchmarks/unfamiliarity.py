@@ -353,24 +353,19 @@ def main() -> None:
     table = Table(title="unfamiliarity AUROC (higher on the unfamiliar rows)")
     for column in ("model", "test", "AUROC", "flagged familiar", "flagged unfamiliar"):
         table.add_column(column, justify="left" if column in ("model", "test") else "right")
-    for name, row in held.items():
-        flags = row["flagged"]
-        table.add_row(
-            name,
-            "water held out (twin)",
-            f"{row['auroc']:.3f}",
-            f"{flags['seen']:.1%}",
-            f"{flags['water']:.1%}",
-        )
-    for name, row in photo.items():
-        flags = row["flagged"]
-        table.add_row(
-            name,
-            "photograph",
-            f"{row['auroc']:.3f}",
-            f"{flags['procedural']:.1%}",
-            f"{flags['photograph']:.1%}",
-        )
+    for rows, test, familiar, unfamiliar in (
+        (held, "water held out (twin)", "seen", "water"),
+        (photo, "photograph", "procedural", "photograph"),
+    ):
+        for name, row in rows.items():
+            flags = row["flagged"]
+            table.add_row(
+                name,
+                test,
+                f"{row['auroc']:.3f}",
+                f"{flags[familiar]:.1%}",
+                f"{flags[unfamiliar]:.1%}",
+            )
     for name, row in offset.items():
         table.add_row(name, "offset > 4 px", f"{row['auroc']:.3f}", "", "")
     console.print(table)

@@ -8,6 +8,7 @@ too: the first to ask builds it under a lock, the others wait and read what it b
 
 import fcntl
 import functools
+import json
 import multiprocessing
 import os
 import pickle
@@ -111,3 +112,11 @@ def exports(tmp_path_factory):
         # The workers' temporary folders share their parent, the session's.
         return _shared_exports(str(base.parent / "exports"))
     return _exports(str(base / "exports"))
+
+
+def rewrite_manifest(folder, change):
+    r"""Applies ``change`` to the manifest of export ``folder`` in place: an export of another
+    kind, for the tests of what the runtime makes of it."""
+    manifest = json.loads((folder / "manifest.json").read_text())
+    change(manifest)
+    (folder / "manifest.json").write_text(json.dumps(manifest))

@@ -10,7 +10,7 @@ import warnings
 import numpy as np
 import pytest
 import torch
-from export_cases import CASES, exports
+from export_cases import CASES, exports, rewrite_manifest
 from scipy import stats
 
 from zoo.data import Dataset
@@ -267,12 +267,6 @@ def _copy(built, tmp_path, case="gmm"):
     return folder
 
 
-def _rewrite_manifest(folder, change):
-    manifest = json.loads((folder / "manifest.json").read_text())
-    change(manifest)
-    (folder / "manifest.json").write_text(json.dumps(manifest))
-
-
 def test_bad_export_folders_are_refused(built, tmp_path):
     folder = _copy(built, tmp_path)
     (folder / "sample.onnx").unlink()
@@ -303,14 +297,14 @@ def test_bad_export_folders_are_refused(built, tmp_path):
     folder = _copy(built, tmp_path / "swapped")
     shutil.copy(folder / "log_prob.onnx", folder / "params.onnx")
     digest = hashlib.sha256((folder / "params.onnx").read_bytes()).hexdigest()
-    _rewrite_manifest(folder, lambda m: m["graphs"]["params"].update(sha256=digest))
+    rewrite_manifest(folder, lambda m: m["graphs"]["params"].update(sha256=digest))
     with pytest.raises(InputError, match="params.onnx is not the params graph"):
         DensityModel.load(folder)
 
     folder = _copy(built, tmp_path / "garbage")
     (folder / "params.onnx").write_bytes(b"not a graph")
     digest = hashlib.sha256(b"not a graph").hexdigest()
-    _rewrite_manifest(folder, lambda m: m["graphs"]["params"].update(sha256=digest))
+    rewrite_manifest(folder, lambda m: m["graphs"]["params"].update(sha256=digest))
     with pytest.raises(InputError, match="onnxruntime cannot load") as error:
         DensityModel.load(folder)
     _one_line(error.value)

@@ -12,7 +12,7 @@ import numpy as np
 import onnx
 import onnxruntime as ort
 import pytest
-from export_cases import CASES, exports
+from export_cases import CASES, exports, rewrite_manifest
 from scipy import stats
 
 from zoo.data import Dataset
@@ -408,12 +408,6 @@ def _copy(built, tmp_path, case, name):
     return folder
 
 
-def _rewrite_manifest(folder, change):
-    manifest = json.loads((folder / "manifest.json").read_text())
-    change(manifest)
-    (folder / "manifest.json").write_text(json.dumps(manifest))
-
-
 def _without_score(manifest, format):
     manifest["format"] = format
     manifest.pop("unfamiliarity", None)
@@ -424,7 +418,7 @@ def _without_score(manifest, format):
 def _format_2(built, tmp_path, case="gmm", name="format-2"):
     r"""A copy of the case's export as format 2 wrote it: no score, its graphs or its entry."""
     folder = _copy(built, tmp_path, case, name)
-    _rewrite_manifest(folder, lambda m: _without_score(m, "aleatoric-zoo/export/2"))
+    rewrite_manifest(folder, lambda m: _without_score(m, "aleatoric-zoo/export/2"))
     for graph in SCORE_GRAPHS:
         if (folder / f"{graph}.onnx").exists():
             (folder / f"{graph}.onnx").unlink()
@@ -457,7 +451,7 @@ def test_an_export_of_format_2_loads_and_says_to_re_export(built, tmp_path):
 
 def test_an_export_made_without_its_data_says_so(built, tmp_path):
     folder = _copy(built, tmp_path, "gmm", "no-data")
-    _rewrite_manifest(
+    rewrite_manifest(
         folder, lambda m: (_without_score(m, EXPORT_FORMAT), m.update(unfamiliarity=None))
     )
     model = DensityModel.load(folder)
@@ -597,13 +591,13 @@ def test_upgrade_refuses_a_missing_or_other_dataset(built, tmp_path):
     other = tmp_path / "other" / "tiny-k2" / "1.0.0"
     shutil.copytree(folders["k2"], other)
     recipe_hash = json.loads((other / "manifest.json").read_text())["recipe_hash"]
-    _rewrite_manifest(other, lambda m: m.update(recipe_hash="0" * 64))
+    rewrite_manifest(other, lambda m: m.update(recipe_hash="0" * 64))
     with pytest.raises(InputError, match="another recipe"):
         upgrade_export(old, out, root=tmp_path / "other")
     # The same recipe, but training conditions of another range than the export's record.
-    _rewrite_manifest(other, lambda m: m.update(recipe_hash=recipe_hash))
+    rewrite_manifest(other, lambda m: m.update(recipe_hash=recipe_hash))
     lower = json.loads((old / "manifest.json").read_text())["condition_range"]["lower"]
-    _rewrite_manifest(old, lambda m: m["condition_range"].update(lower=[v - 0.5 for v in lower]))
+    rewrite_manifest(old, lambda m: m["condition_range"].update(lower=[v - 0.5 for v in lower]))
     with pytest.raises(InputError, match="not the ones .* was trained on"):
         upgrade_export(old, out, root=tmp_path / "other")
     assert not out.exists() and not list(tmp_path.glob("upgraded.*"))

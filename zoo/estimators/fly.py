@@ -513,8 +513,9 @@ def fly_model(
 
 
 def _fraction(values: np.ndarray) -> dict[str, float] | None:
-    r"""The mean and largest per-frame fraction of unfamiliar landmarks, over the frames
-    with landmarks; ``None`` for a model without the score."""
+    r"""The mean and largest per-frame fraction of unfamiliar landmarks over the frames with
+    landmarks, and how many of those frames flag any; ``None`` for a model without the
+    score."""
     seen = values[np.isfinite(values)]
     if not seen.size:
         return None
