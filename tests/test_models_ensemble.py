@@ -151,6 +151,22 @@ def test_the_export_runs_in_the_runtime_with_the_epistemic_score(
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("name", ["gaussian", "any"])
+def test_the_ensembles_unfamiliarity_is_the_mean_of_its_members(
+    built, ensembles, exported_ensembles, name
+):
+    # Each member's Gaussian is fitted on its own features of the same training rows, as the
+    # member's own export fits it: the ensemble's score is their mean.
+    x, _ = (t.numpy() for t in _test_rows(built))
+    model = DensityModel.load(exported_ensembles(name).folder)
+    members = {"gaussian": ("gmm", "gaussian"), "any": ("gmm", "flow", "discretized")}[name]
+    scores = [DensityModel.load(built[1][case].folder).unfamiliarity(x) for case in members]
+    entry = model.manifest["unfamiliarity"]
+    assert len(entry["members"]) == len(members)
+    np.testing.assert_allclose(model.unfamiliarity(x), np.mean(scores, 0), rtol=1e-4, atol=1e-3)
+
+
+@pytest.mark.slow
 def test_eval_scores_the_epistemic_uncertainty_of_every_row(built, ensembles, exported_ensembles):
     result, exported = ensembles("any"), exported_ensembles("any")
     metrics = evaluate_run(result.folder, plots=False, epistemic_samples=64)
