@@ -352,11 +352,7 @@ def test_the_fixed_gaussian_has_no_score(built):
     assert not any(p.name.startswith(SCORE_GRAPHS) for p in result.folder.iterdir())
     model = DensityModel.load(result.folder)
     x = np.zeros((2, *model.condition_shape), np.float32)
-    for call in (
-        lambda: model.unfamiliarity(x),
-        lambda: model.encoded_unfamiliarity(model.encode(x)),
-        lambda: model.unfamiliarity_threshold,
-    ):
+    for call in _score_calls(model, x):
         with pytest.raises(InputError, match="fixed Gaussian") as error:
             call()
         _one_line(error.value)
@@ -402,6 +398,15 @@ def test_bad_conditions_get_the_other_graphs_errors(built, case):
         _one_line(error.value)
 
 
+def _score_calls(model, x):
+    r"""Every call that needs the score: the runtime's two scores and its threshold."""
+    return (
+        lambda: model.unfamiliarity(x),
+        lambda: model.encoded_unfamiliarity(model.encode(x)),
+        lambda: model.unfamiliarity_threshold,
+    )
+
+
 def _copy(built, tmp_path, case, name):
     folder = tmp_path / name
     shutil.copytree(built[1][case].folder, folder)
@@ -439,11 +444,7 @@ def test_an_export_of_format_2_loads_and_says_to_re_export(built, tmp_path):
     original = DensityModel.load(built[1]["gmm"].folder).log_prob(*inputs.values())
     assert got.tobytes() == original.tobytes()
     x = inputs["condition"]
-    for call in (
-        lambda: model.unfamiliarity(x),
-        lambda: model.encoded_unfamiliarity(model.encode(x)),
-        lambda: model.unfamiliarity_threshold,
-    ):
+    for call in _score_calls(model, x):
         with pytest.raises(InputError, match="re-export") as error:
             call()
         assert "aleatoric-zoo/export/2" in _one_line(error.value)

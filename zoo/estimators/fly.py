@@ -52,7 +52,11 @@ from zoo.estimators.flight import Flight, Observation
 from zoo.estimators.flight_recipe import FlightRecipe, load_flight_recipe
 from zoo.estimators.gaussian_sum import GaussianSumFilter
 from zoo.estimators.landmark_mixtures import check_params, landmark_mixtures
-from zoo.estimators.likelihood import FrameLikelihood, LandmarkLikelihood
+from zoo.estimators.likelihood import (
+    FrameLikelihood,
+    LandmarkLikelihood,
+    check_unfamiliar_power,
+)
 from zoo.estimators.navigation import (
     consistency,
     error_summary,
@@ -162,10 +166,7 @@ class FilterSettings:
             raise InputError(
                 f"the frame's shared error must be at least 0 px, got {self.frame_error}"
             )
-        if not 0 < self.unfamiliar_power <= 1:
-            raise InputError(
-                f"the unfamiliar landmarks' power must be in (0, 1], got {self.unfamiliar_power}"
-            )
+        check_unfamiliar_power(self.unfamiliar_power)
         if self.reacquire_support < 1:
             raise InputError(
                 f"the re-acquisition support must be at least 1, got {self.reacquire_support}"

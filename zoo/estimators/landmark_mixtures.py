@@ -63,11 +63,11 @@ class LandmarkMixtures:
 
     def tempered(self, unfamiliar: np.ndarray, power: float) -> "LandmarkMixtures":
         r"""The mixtures with the landmarks ``unfamiliar`` :math:`(L,)` tempered by ``power``
-        :math:`eta \in (0, 1]`: each of their Gaussians' covariances divided by
-        :math:`eta`, as :math:`\mathcal{N}(\cdot; \mu, \Sigma)^eta \propto
-        \mathcal{N}(\cdot; \mu, \Sigma / eta)` (the particle filter's
+        :math:`\beta \in (0, 1]`: each of their Gaussians' covariances divided by
+        :math:`\beta`, as :math:`\mathcal{N}(\cdot; \mu, \Sigma)^\beta \propto
+        \mathcal{N}(\cdot; \mu, \Sigma / \beta)` (the particle filter's
         :class:`~zoo.estimators.FrameLikelihood` raises the density itself to
-        :math:`eta`)."""
+        :math:`\beta`)."""
         if power == 1.0 or not unfamiliar.any():
             return self
         scale = np.where(unfamiliar, 1.0 / power, 1.0)[:, None, None, None]

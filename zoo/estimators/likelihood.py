@@ -20,7 +20,13 @@ References:
     | Recursive Bayesian Estimation: Navigation and Tracking Applications (Bergman, 1999)
 """
 
-__all__ = ["FrameLikelihood", "LandmarkLikelihood", "informative_sum", "require_encoded"]
+__all__ = [
+    "FrameLikelihood",
+    "LandmarkLikelihood",
+    "check_unfamiliar_power",
+    "informative_sum",
+    "require_encoded",
+]
 
 import numpy as np
 
@@ -68,10 +74,7 @@ class LandmarkLikelihood:
             raise InputError(
                 f"{model.model_id} models K = {model.K} residuals; landmark matches have K = 2"
             )
-        if not 0 < unfamiliar_power <= 1:
-            raise InputError(
-                f"the unfamiliar landmarks' power must be in (0, 1], got {unfamiliar_power}"
-            )
+        check_unfamiliar_power(unfamiliar_power)
         require_encoded(model)
         self.model = model
         self.unfamiliar_power = unfamiliar_power
@@ -186,6 +189,16 @@ class FrameLikelihood:
         one's log density is multiplied by the likelihood's ``unfamiliar_power``.
         """
         return informative_sum(self.per_landmark(hypotheses), self.weights)
+
+
+def check_unfamiliar_power(power: float) -> None:
+    r"""Checks a power :math:`\beta` of unfamiliar landmarks: in :math:`(0, 1]`.
+
+    Raises:
+        InputError: It is not (NaN included).
+    """
+    if not 0 < power <= 1:
+        raise InputError(f"the unfamiliar landmarks' power must be in (0, 1], got {power}")
 
 
 def require_encoded(model: DensityModel) -> None:

@@ -4,7 +4,8 @@ A conditional density is trustworthy only near the conditions it was trained on,
 log density cannot say where that is: a surface unlike any in training still gets a sharp,
 confident mixture. Its encoder's features can. After training, the features of the training
 conditions are standardised and a Gaussian mixture is fitted to them (scikit-learn's EM; one
-Gaussian, :data:`COMPONENTS`, as measured); the score of a condition is the negative log density of its features under that mixture,
+Gaussian, :data:`COMPONENTS`, as measured); the score of a condition is the negative log
+density of its features under that mixture,
 
 .. math:: u(x) = -\log \sum_{c=1}^C w_c \, \mathcal{N}(W^\top (f(x) - \mu); m_c, \Sigma_c),
 
@@ -425,17 +426,21 @@ def export_score(
         return encoder.run(None, {"condition": x})[0]
 
     data = Dataset.open(dataset, verify=False)
-    conditions = {}
-    features = {}
-    for split_name in ("train", "val"):
+
+    def strided(split_name: str) -> np.ndarray:
         split = data.split(split_name)
         try:
             rows = strided_rows((b["condition"] for b in split.batches()), len(split))
-            kept = list(rows)
+            return np.concatenate(list(rows)).astype(np.float32)
         finally:
             split.close()
-        conditions[split_name] = np.concatenate(kept)
-        features[split_name] = encoded(encode_rows, iter(kept))
+
+    # The training conditions are let go once encoded; the validation ones probe the graph.
+    val_conditions = strided("val")
+    features = {
+        "train": encoded(encode_rows, iter([strided("train")])),
+        "val": encoded(encode_rows, iter([val_conditions])),
+    }
     densities = fit_feature_densities(features["train"], widths, components)
     width = int(features["train"].shape[1])
     head = score_graph(densities, width, entry["opset"], encode.ir_version)
@@ -448,7 +453,6 @@ def export_score(
         return score(densities, encode_rows(x), dtype)
 
     val_features = features["val"].astype(np.float32)
-    val_conditions = conditions["val"].astype(np.float32)
     graphs = {}
     for name, model, input_name, rows, judge in (
         (ENCODED_GRAPH, head, "features", val_features, reference),

@@ -62,9 +62,9 @@ def describe_export(folder: Path) -> dict[str, Any] | None:
         card = ""
     found = _NLL.search(card)
     row["nll"] = float(found.group(1)) if found else None
-    aurocs = {key: pattern.search(card) for key, pattern in _AUROC.items()}
+    matches = {key: pattern.search(card) for key, pattern in _AUROC.items()}
     row["unfamiliarity_auroc"] = {
-        key: float(found.group(1)) for key, found in aurocs.items() if found
+        key: float(match.group(1)) for key, match in matches.items() if match
     } or None
     try:
         bench = json.loads((folder / "bench.json").read_text())

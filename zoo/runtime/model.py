@@ -95,10 +95,10 @@ _BOUND_GRAPHS = {
 r"""The graphs whose repeated small calls go through bound buffers (:mod:`zoo.runtime.binding`),
 with their inputs in the order the methods pass them."""
 _BOUND_SHAPES = 8
+r"""The input shapes a thread keeps bound per graph: an estimator repeats a few."""
 _JUDGES = ("unfamiliarity",)
 r"""The graphs that score how unfamiliar a condition is: they judge conditions beyond the
 training range rather than warn of them."""
-r"""The input shapes a thread keeps bound per graph: an estimator repeats a few."""
 
 
 def check_manifest(manifest: Any, where: str = MANIFEST) -> None:
