@@ -31,6 +31,7 @@ import os
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import argparse  # noqa: E402
+import dataclasses  # noqa: E402
 import functools  # noqa: E402
 import json  # noqa: E402
 import sys  # noqa: E402
@@ -103,41 +104,71 @@ def histogram(path: Path, title: str, groups: dict, threshold: float | None) -> 
     plt.close(figure)
 
 
-def held_out(twin: DensityModel, scored: str, data_root: Path, console: Console) -> dict:
-    """Water against the seen terrains on the test split of dataset `scored`, by `twin`, a
-    model trained on that dataset's recipe without water; and the mixture sweep."""
-    name, version = scored.split("@")
-    test = Dataset.open(data_root / name / version).split("test").load(labels=True)
-    water = test["terrain"] == 4
-    shipped = scores(twin, test["condition"])
-    excess = twin.out_of_range(test["condition"])
-    own_name, own_version = twin.manifest["dataset"]["identifier"].split("@")
-    own = Dataset.open(data_root / own_name / own_version).split("train")
-    try:
-        rows = strided_rows((b["condition"] for b in own.batches()), len(own))
-        train = encoded(twin.encode, rows)
-    finally:
-        own.close()
-    features = encoded(twin.encode, iter([test["condition"]]))
+@dataclasses.dataclass
+class TwinRows:
+    """What the held-out tests read of a twin, once: the test split of the dataset it scores
+    (with its labels), its own training conditions (strided as the export's fit strides them),
+    and both encoded."""
+
+    twin: DensityModel
+    scored: str
+    test: dict
+    train: np.ndarray
+    test_features: np.ndarray
+    train_features: np.ndarray
+
+    @classmethod
+    def read(cls, twin: DensityModel, scored: str, data_root: Path) -> "TwinRows":
+        name, version = scored.split("@")
+        test = Dataset.open(data_root / name / version).split("test").load(labels=True)
+        own_name, own_version = twin.manifest["dataset"]["identifier"].split("@")
+        own = Dataset.open(data_root / own_name / own_version).split("train")
+        try:
+            rows = strided_rows((b["condition"] for b in own.batches()), len(own))
+            train = np.concatenate(list(rows))
+        finally:
+            own.close()
+        return cls(
+            twin,
+            scored,
+            test,
+            train,
+            encoded(twin.encode, iter([test["condition"]])),
+            encoded(twin.encode, iter([train])),
+        )
+
+    @property
+    def water(self) -> np.ndarray:
+        return self.test["terrain"] == 4
+
+
+def held_out(rows: TwinRows, console: Console) -> dict:
+    """Water against the seen terrains on the test split of the dataset the twin scores (a
+    model trained on that dataset's recipe without water); and the mixture sweep."""
+    twin, water = rows.twin, rows.water
+    shipped = score_of(twin, rows.test_features)
+    excess = twin.out_of_range(rows.test["condition"])
     sweep = {}
     for components in SWEEP:
-        densities = fit_feature_densities(train, [train.shape[1]], components)
-        values = score(densities, features)
+        densities = fit_feature_densities(
+            rows.train_features, [rows.train_features.shape[1]], components
+        )
+        values = score(densities, rows.test_features)
         sweep[str(components)] = auroc(values[~water], values[water])
         console.print(
-            f"{twin.model_id} on {scored}, water held out, {components} Gaussians: "
+            f"{twin.model_id} on {rows.scored}, water held out, {components} Gaussians: "
             f"AUROC {sweep[str(components)]:.3f}"
         )
     threshold = twin.unfamiliarity_threshold
     histogram(
-        RESULTS / f"unfamiliarity_held_out_{name}.png",
-        f"{twin.model_id}: {scored} test surfaces, water never seen",
+        RESULTS / f"unfamiliarity_held_out_{rows.scored.split('@')[0]}.png",
+        f"{twin.model_id}: {rows.scored} test surfaces, water never seen",
         {"seen terrains": shipped[~water], "water (held out)": shipped[water]},
         threshold,
     )
     return {
         "twin": str(twin.folder),
-        "scored": scored,
+        "scored": rows.scored,
         "rows": {"seen": int((~water).sum()), "water": int(water.sum())},
         "auroc": auroc(shipped[~water], shipped[water]),
         "auroc_out_of_range_excess": auroc(excess[~water], excess[water]),
@@ -161,9 +192,7 @@ def gaussian_scores(train: np.ndarray, *tests: np.ndarray) -> list[np.ndarray]:
     return [score(densities, test.astype(np.float64)) for test in tests]
 
 
-def why_water(
-    twin: DensityModel, scored: str, data_root: Path, procedural: np.ndarray, photo: np.ndarray
-) -> dict:
+def why_water(rows: TwinRows, procedural: np.ndarray, photo: np.ndarray) -> dict:
     """Why a density of the twin's features misses held-out water: the surfaces' class mix, the
     score of water's outliers against the seen terrains' outliers, what a supervised classifier
     finds (three-fold cross-validated on the test split; an upper bound no unsupervised score
@@ -172,11 +201,9 @@ def why_water(
     from sklearn.linear_model import LogisticRegression
     from sklearn.model_selection import cross_val_predict
 
-    name, version = scored.split("@")
-    test = Dataset.open(data_root / name / version).split("test").load(labels=True)
-    water, outlier = test["terrain"] == 4, test["match_class"] == 1
-    features = encoded(twin.encode, iter([test["condition"]]))
-    shipped = score_of(twin, features)
+    test, features, water = rows.test, rows.test_features, rows.water
+    outlier = test["match_class"] == 1
+    shipped = score_of(rows.twin, features)
     standard = (features - features.mean(0)) / (features.std(0) + 1e-6)
     pixels = test["condition"].reshape(len(water), -1)
     classifiers = {
@@ -192,17 +219,9 @@ def why_water(
         )
         for label, (c, x) in classifiers.items()
     }
-    own_name, own_version = twin.manifest["dataset"]["identifier"].split("@")
-    own = Dataset.open(data_root / own_name / own_version).split("train")
-    try:
-        train = np.concatenate(
-            list(strided_rows((b["condition"] for b in own.batches()), len(own)))
-        )
-    finally:
-        own.close()
-    side = twin.condition_shape[0]
+    side = rows.twin.condition_shape[0]
     statistics, familiar, unfamiliar = gaussian_scores(
-        summary_statistics(train),
+        summary_statistics(rows.train),
         summary_statistics(test["condition"]),
         summary_statistics(crop(procedural, side)),
         summary_statistics(crop(photo, side)),
@@ -332,22 +351,18 @@ def main() -> None:
     )
     args = parser.parse_args()
     console = Console(width=140)
+    procedural, photo_surfaces = flown_surfaces(args.seed)
     held = {}
     for pair in args.held_out:
         folder, scored = pair.split("=")
         twin = DensityModel.load(folder, out_of_range="ignore")
-        held[f"{twin.family}.{scored.split('@')[0]}"] = held_out(
-            twin, scored, args.data_root, console
-        )
+        rows = TwinRows.read(twin, scored, args.data_root)
+        held[f"{twin.family}.{scored.split('@')[0]}"] = {
+            **held_out(rows, console),
+            "why": why_water(rows, procedural, photo_surfaces),
+        }
     models = [DensityModel.load(path, out_of_range="ignore") for path in args.models]
-    procedural, photo_surfaces = flown_surfaces(args.seed)
     photo = photographs(models, procedural, photo_surfaces)
-    for pair in args.held_out:
-        folder, scored = pair.split("=")
-        twin = DensityModel.load(folder, out_of_range="ignore")
-        held[f"{twin.family}.{scored.split('@')[0]}"]["why"] = why_water(
-            twin, scored, args.data_root, procedural, photo_surfaces
-        )
     offset = offsets(models, args.frames, args.seed)
     cost = costs(models)
     table = Table(title="unfamiliarity AUROC (higher on the unfamiliar rows)")
