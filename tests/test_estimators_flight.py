@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 
 from zoo.errors import InputError
-from zoo.estimators.flight import Flight, Observation
-from zoo.estimators.flight_recipe import FlightRecipe, load_flight_recipe
 from zoo.estimators.navigation import reacquisition, textureless_stretches
-from zoo.estimators.terrain_map import TerrainMap, crop, texture
 from zoo.trn import TERRAINS, SurfaceSimulator, TRNConfig, match_landmarks
+from zoo.trn.flight import Flight, Observation
+from zoo.trn.flight_recipe import FlightRecipe, load_flight_recipe
+from zoo.trn.terrain_map import TerrainMap, crop, texture
 
 FLIGHTS = Path(__file__).parent.parent / "flights"
 TINY = FLIGHTS / "tiny.toml"
@@ -309,7 +309,7 @@ def test_recipe_dataclasses_validate_themselves():
 def test_flight_imports_without_torch():
     code = (
         "import sys; sys.modules['torch'] = None; sys.modules['onnx'] = None\n"
-        "import zoo.estimators.flight, zoo.estimators.flight_recipe\n"
+        "import zoo.trn.flight, zoo.trn.flight_recipe\n"
         "assert 'h5py' not in sys.modules and 'zoo.data' not in sys.modules\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True)

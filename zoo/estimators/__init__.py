@@ -49,10 +49,12 @@ __all__ = [
     "systematic_resample",
 ]
 
+from zoo.trn.flight import Flight, Observation
+from zoo.trn.flight_recipe import FlightRecipe, load_flight_recipe
+from zoo.trn.terrain_map import TerrainMap
+
 from .ekf import RobustKalmanFilter
 from .fix import Fix, FixSearch, frame_fix
-from .flight import Flight, Observation
-from .flight_recipe import FlightRecipe, load_flight_recipe
 from .fly import FilterSettings, flight_table, fly
 from .gaussian_sum import GaussianSumFilter
 from .landmark_mixtures import LandmarkMixtures, landmark_mixtures
@@ -64,4 +66,3 @@ from .particle_filter import (
     normalise_log_weights,
     systematic_resample,
 )
-from .terrain_map import TerrainMap

@@ -48,8 +48,6 @@ from zoo.core.machine import describe_machine
 from zoo.errors import InputError
 from zoo.estimators.ekf import RobustKalmanFilter
 from zoo.estimators.fix import FixSearch, frame_fix
-from zoo.estimators.flight import Flight, Observation
-from zoo.estimators.flight_recipe import FlightRecipe, load_flight_recipe
 from zoo.estimators.gaussian_sum import GaussianSumFilter
 from zoo.estimators.landmark_mixtures import check_params, landmark_mixtures
 from zoo.estimators.likelihood import (
@@ -68,6 +66,8 @@ from zoo.estimators.navigation import (
 from zoo.estimators.particle_filter import ParticleFilter
 from zoo.runtime import DensityModel
 from zoo.trn import training_offsets_caveat
+from zoo.trn.flight import Flight, Observation
+from zoo.trn.flight_recipe import FlightRecipe, load_flight_recipe
 
 FLIGHT_FORMAT = "aleatoric-zoo/flight/2"
 

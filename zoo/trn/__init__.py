@@ -17,7 +17,7 @@ residual :math:`\epsilon` (true minus matched location, row then column). Per ro
    (:data:`CLASSES`).
 
 Steps 2 to 4 are :func:`match_landmarks`, which a flight simulator calls on patches of a whole
-map (:mod:`zoo.estimators.flight`).
+map (:mod:`zoo.trn.flight`).
 
 With the defaults (:class:`TRNConfig`: 32 px template, 64 px window, true offsets within
 ±4 px, rotation within ±3°, scale within ±3%, the default terrain mix and camera effects) the

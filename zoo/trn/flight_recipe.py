@@ -54,9 +54,11 @@ from typing import Any
 
 from zoo.core.files import read_toml
 from zoo.errors import InputError
-from zoo.estimators.terrain_map import TerrainMap
-from zoo.trn import TERRAINS, CameraEffects, TRNConfig
-from zoo.trn.config import DEFAULT_TERRAIN_WEIGHTS
+
+from .camera import CameraEffects
+from .config import DEFAULT_TERRAIN_WEIGHTS, TRNConfig
+from .terrain import TERRAINS
+from .terrain_map import TerrainMap
 
 NAME_PATTERN = re.compile(r"^[a-z0-9][a-z0-9._-]*$")
 
@@ -160,7 +162,7 @@ class LandmarkSettings:
     r"""The landmark database and how many landmarks a frame matches.
 
     Candidate landmarks lie on a square grid over the map; those with the most texture (the
-    weakest direction of their template's gradient, :func:`zoo.estimators.terrain_map.texture`)
+    weakest direction of their template's gradient, :func:`zoo.trn.terrain_map.texture`)
     are kept.
 
     Arguments:

@@ -1,7 +1,7 @@
 r"""A simulated TRN flight: a map, a path, drifting odometry and closed-loop landmark matches.
 
 A nadir camera flies a smooth path over one large map
-(:class:`~zoo.estimators.terrain_map.TerrainMap`) at 1 map pixel per image pixel, so a map point
+(:class:`~zoo.trn.terrain_map.TerrainMap`) at 1 map pixel per image pixel, so a map point
 :math:`m` seen from camera position :math:`p` (row, column) is at camera coordinates
 :math:`u = m - p`. Each frame, the landmarks of a database in view of the camera at its true
 position are matched in search windows placed where the estimator predicts them: at
@@ -35,9 +35,10 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.interpolate import CubicSpline
 
-from zoo.estimators.flight_recipe import FlightRecipe
-from zoo.estimators.terrain_map import TerrainMap, crop, texture
-from zoo.trn import CLASSES, match_landmarks
+from .flight_recipe import FlightRecipe
+from .matching import CLASSES
+from .source import match_landmarks
+from .terrain_map import TerrainMap, crop, texture
 
 # Waypoints of the closed path, and the spline samples per waypoint its length is measured on.
 _WAYPOINTS = 7

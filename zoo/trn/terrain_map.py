@@ -19,10 +19,11 @@ from pathlib import Path
 import numpy as np
 
 from zoo.errors import InputError
-from zoo.trn import TERRAINS, read_terrain_image
-from zoo.trn.config import DEFAULT_TERRAIN_WEIGHTS
-from zoo.trn.noise import smooth_field
-from zoo.trn.terrain import render_terrain
+
+from .config import DEFAULT_TERRAIN_WEIGHTS
+from .image import read_terrain_image
+from .noise import smooth_field
+from .terrain import TERRAINS, render_terrain
 
 # Tiles rendered at a time: a 640 px tile's temporaries take some 40 MB each.
 _CHUNK = 4
