@@ -1,10 +1,12 @@
 r"""What machine a measurement ran on, for the JSON that benchmarks and ``zoo bench`` write."""
 
-__all__ = ["describe_machine"]
+__all__ = ["available_memory", "describe_machine"]
 
 import os
 import platform
 from pathlib import Path
+
+MEMINFO = Path("/proc/meminfo")
 
 
 def describe_machine() -> dict[str, object]:
@@ -24,3 +26,19 @@ def describe_machine() -> dict[str, object]:
         "platform": platform.platform(),
         "python": platform.python_version(),
     }
+
+
+def available_memory() -> int | None:
+    r"""Bytes of memory a new allocation can have without swapping: ``MemAvailable`` of
+    ``/proc/meminfo`` where there is one, else the free physical pages (``os.sysconf``), else
+    ``None``."""
+    try:
+        for line in MEMINFO.read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (AttributeError, OSError, ValueError):
+        return None

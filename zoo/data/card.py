@@ -39,6 +39,15 @@ SOURCE_TEXT = {
         "clouds, content change, blur and sensor noise; the condition is the similarity surface "
         "re-centred on its peak and the residual the true minus the matched location in pixels"
     ),
+    "trn-flight": (
+        "the TRN-style surfaces of a simulated flight's own landmarks (after Acharya et al. "
+        "(2025), Section V): landmarks drawn from the flight's database, the most textured "
+        "templates of its map (procedural terrain or a user's orthophoto), are matched by "
+        "normalised cross-correlation over the camera's search window as the flight matches "
+        "them, seen with a sub-pixel true offset, small rotation and scale errors and the "
+        "flight's camera effects; the condition is the similarity surface re-centred on its "
+        "peak and the residual the true minus the matched location in pixels"
+    ),
     "import": "a residual log recorded by a user's own system and imported unchanged",
 }
 
@@ -182,8 +191,15 @@ def _geometry(manifest: dict[str, Any]) -> list[str]:
         if side == bins
         else f"{side}² pixels about the peak, within residual bounds {bins} px wide"
     )
+    flight = (
+        f"The landmarks are drawn uniformly from the {geometry['landmarks']:,} of flight "
+        f"{geometry['flight']}'s database, on its {geometry['map_size'][0]}×"
+        f"{geometry['map_size'][1]} px {geometry['map']} map. "
+        if "flight" in geometry
+        else ""
+    )
     return [
-        f"Templates of {geometry['template_size']} px are matched over search windows of "
+        f"{flight}Templates of {geometry['template_size']} px are matched over search windows of "
         f"{geometry['window_size']} px (a {geometry['search_range']} px search range, "
         f"{geometry['surface_shape'][0]}² placements); the true landmark lies within "
         f"{offsets}. Conditions are the "

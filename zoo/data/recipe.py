@@ -15,8 +15,11 @@ from zoo.core.files import read_toml, sha256_file
 from zoo.errors import InputError
 from zoo.sim import DEFAULT_BOUNDS, IMAGE_RANGES, SGEDRanges
 from zoo.trn import TRNConfig
+from zoo.trn.flight_recipe import load_flight_recipe
+from zoo.trn.flight_surfaces import Offsets
 
-SIMULATOR_SOURCES = ("sged-scalar", "sged-param", "sged-image", "trn-surface")
+SIMULATOR_SOURCES = ("sged-scalar", "sged-param", "sged-image", "trn-surface", "trn-flight")
+TRN_SOURCES = ("trn-surface", "trn-flight")
 SOURCES = (*SIMULATOR_SOURCES, "import")
 
 TOP_LEVEL_FIELDS = {
@@ -31,6 +34,8 @@ TOP_LEVEL_FIELDS = {
     "splits",
     "simulator",
     "import",
+    "flight",
+    "offsets",
 }
 SPLITS = ("train", "val", "test")
 SOURCE_FIELDS = {
@@ -58,13 +63,17 @@ class Recipe:
         bounds: Lower and upper residual bound per dimension, or ``None`` for an import
             recipe that takes them from the data. A ``trn-surface`` recipe's bounds are
             :math:`\pm B` in both dimensions with :math:`2B` an odd number of pixels, by
-            default the whole residual window (:class:`zoo.trn.TRNConfig`).
+            default the whole residual window (:class:`zoo.trn.TRNConfig`); a ``trn-flight``
+            recipe's too, by default :math:`S / 2 + \lceil` ``max`` :math:`\rceil` for its
+            flight's matcher and its largest offset.
         splits: Rows per split for simulator sources, ``None`` for ``import``.
-        options: The ``[simulator]`` or ``[import]`` table with defaults filled in.
+        options: The ``[simulator]`` or ``[import]`` table with defaults filled in; for
+            ``trn-flight``, ``flight`` (the flight recipe's path as the recipe gives it and
+            the sha256 of its bytes) and ``offsets`` (:class:`zoo.trn.flight_surfaces.Offsets`).
         description: Free text for the dataset card.
         folder: Folder of the recipe file, against which an import path is resolved.
-        data_sha256: Checksum of the imported log or of the terrain image, part of the recipe
-            hash.
+        data_sha256: Checksum of the imported log or of the terrain image (a ``trn-flight``
+            recipe's flight's map image), part of the recipe hash.
     """
 
     name: str
@@ -151,9 +160,15 @@ def parse_recipe(data: dict[str, Any], folder: Path = Path(".")) -> Recipe:
     else:
         if "import" in data:
             raise InputError(f"source {source!r} takes no [import] table")
-        K = _optional(data, "K", int, 2) if source == "trn-surface" else _required(data, "K", int)
+        for table in ("flight", "offsets"):
+            if table in data and source != "trn-flight":
+                raise InputError(f"source {source!r} takes no [{table}] table")
+        K = _optional(data, "K", int, 2) if source in TRN_SOURCES else _required(data, "K", int)
+        data_sha256 = None
         if source == "trn-surface":
             options, bounds = _trn_options(data.get("simulator", {}), bounds, K)
+        elif source == "trn-flight":
+            options, bounds, data_sha256 = _flight_options(data, bounds, K, folder)
         else:
             options = _simulator_options(source, data.get("simulator", {}), K)
         splits = _splits(data.get("splits"))
@@ -161,7 +176,6 @@ def parse_recipe(data: dict[str, Any], folder: Path = Path(".")) -> Recipe:
         raise InputError(f"K must be at least 1, got {K}")
     if bounds is None and source != "import":
         bounds = list(DEFAULT_BOUNDS)
-    data_sha256 = None
     if source == "import":
         data_sha256 = _file_sha256(options["path"], folder, "residual log")
     elif source == "trn-surface" and options["image"] is not None:
@@ -253,23 +267,79 @@ def _simulator_options(source: str, table: Any, K: int) -> dict[str, Any]:
 
 def _trn_options(table: Any, bounds: Any, K: int) -> tuple[dict[str, Any], Any]:
     r"""The ``trn-surface`` settings as plain data, and the bounds they imply or accept."""
-    if K != 2:
-        raise InputError(f"source 'trn-surface' is two-dimensional: K must be 2, got {K}")
+    _two_dimensional("trn-surface", K)
     if not isinstance(table, dict):
         raise InputError("[simulator] must be a table")
     try:
         config = TRNConfig.from_mapping(table)
-        if bounds is not None:
-            lower, upper = _bounds(bounds, K)
-            if len(set(upper)) != 1 or any(low != -upper[0] for low in lower):
-                raise ValueError(
-                    f"source 'trn-surface' needs bounds [-B, B] in both dimensions, got {bounds!r}"
-                )
-            config = dataclasses.replace(config, bound=upper[0])
     except ValueError as error:
         raise InputError(str(error)) from None
+    config = _square_bounds("trn-surface", config, bounds)
     bound = config.residual_bound
     return config.to_mapping(), [-bound, bound]
+
+
+def _flight_options(
+    data: dict[str, Any], bounds: Any, K: int, folder: Path
+) -> tuple[dict[str, Any], Any, str | None]:
+    r"""The ``trn-flight`` settings as plain data, the bounds they imply or accept, and the
+    checksum of the flight's map image, if it has one."""
+    _two_dimensional("trn-flight", K)
+    if "simulator" in data:
+        raise InputError(
+            "source 'trn-flight' takes no [simulator] table: its matcher and camera are the "
+            "flight recipe's [camera]"
+        )
+    table = data.get("flight")
+    if not isinstance(table, dict) or "recipe" not in table:
+        raise InputError(
+            "source 'trn-flight' needs a [flight] table naming its flight recipe, "
+            'e.g. recipe = "flights/tiny.toml"'
+        )
+    unknown = sorted(set(table) - {"recipe"})
+    if unknown:
+        raise InputError(f"unknown flight field {unknown[0]!r}; [flight] takes recipe")
+    path = _required(table, "recipe", str)
+    flight = load_flight_recipe(folder / path)
+    matcher = flight.camera.matcher
+    offsets = data.get("offsets", {})
+    if not isinstance(offsets, dict):
+        raise InputError("[offsets] must be a table")
+    try:
+        offsets = Offsets.from_mapping(offsets, matcher)
+    except ValueError as error:
+        raise InputError(f"[offsets] {error}") from None
+    if bounds is None:
+        bound = matcher.surface_size / 2 + math.ceil(offsets.max)
+    else:
+        bound = _square_bounds("trn-flight", matcher, bounds).residual_bound
+    options = {
+        "flight": {"recipe": path, "sha256": _file_sha256(path, folder, "flight recipe")},
+        "offsets": dataclasses.asdict(offsets),
+    }
+    image = flight.map.image
+    image_sha256 = None if image is None else _file_sha256(image.name, image.parent, "map image")
+    return options, [-bound, bound], image_sha256
+
+
+def _two_dimensional(source: str, K: int) -> None:
+    if K != 2:
+        raise InputError(f"source {source!r} is two-dimensional: K must be 2, got {K}")
+
+
+def _square_bounds(source: str, config: TRNConfig, bounds: Any) -> TRNConfig:
+    r"""The matcher with a recipe's bounds :math:`[-B, B]^2`, checked, if it gives them."""
+    if bounds is None:
+        return config
+    lower, upper = _bounds(bounds, 2)
+    try:
+        if len(set(upper)) != 1 or any(low != -upper[0] for low in lower):
+            raise ValueError(
+                f"source {source!r} needs bounds [-B, B] in both dimensions, got {bounds!r}"
+            )
+        return dataclasses.replace(config, bound=upper[0])
+    except ValueError as error:
+        raise InputError(str(error)) from None
 
 
 def _import_options(table: Any, folder: Path) -> dict[str, Any]:
@@ -321,7 +391,7 @@ def _bounds(value: Any, K: int | None) -> tuple[tuple[float, ...], tuple[float, 
     return lower, upper
 
 
-def _file_sha256(path: str, folder: Path, what: str) -> str:
+def _file_sha256(path: str | Path, folder: Path, what: str) -> str:
     resolved = folder / path
     try:
         return sha256_file(resolved)

@@ -1,6 +1,6 @@
 r"""Row sources: what fills the shards of a recipe, a simulator or an imported residual log."""
 
-__all__ = ["RowSource", "SimulatorRows", "SurfaceRows", "open_source"]
+__all__ = ["FlightRows", "RowSource", "SimulatorRows", "SurfaceRows", "open_source"]
 
 import dataclasses
 from typing import Protocol
@@ -14,6 +14,9 @@ from zoo.errors import InputError
 from zoo.sim import ImageConditioned, ParameterConditioned, ScalarConditioned, SGEDRanges
 from zoo.sim.parameter import condition_names
 from zoo.trn import SurfaceSimulator, TRNConfig, read_terrain_image
+from zoo.trn.flight import Flight
+from zoo.trn.flight_recipe import load_flight_recipe
+from zoo.trn.flight_surfaces import FlightSurfaces, Offsets
 
 
 class RowSource(Protocol):
@@ -119,19 +122,65 @@ class SurfaceRows:
         )
 
 
-def open_source(recipe: Recipe) -> RowSource:
-    r"""The row source a recipe names; an imported log or a terrain image is read and
-    validated here.
+class FlightRows:
+    r"""Surfaces of a flight's own landmarks on its own map, labelled by match class and
+    terrain (:mod:`zoo.trn.flight_surfaces`, where a recipe is shown).
+
+    The flight's map and landmark database are built once, here
+    (:meth:`zoo.trn.flight.Flight.from_recipe`); each row then draws a landmark of the database,
+    its true offset, rotation and scale error and is matched as the flight matches it.
+
+    Arguments:
+        recipe: A ``trn-flight`` recipe; its flight recipe is read again here.
 
     Raises:
-        InputError: The imported log or terrain image is unreadable or invalid.
-            The simulator rejects the recipe's parameters.
+        InputError: The flight recipe or its map image can no longer be read, or its
+            procedural map would not fit in memory.
+        ValueError: The flight has no landmarks.
+    """
+
+    truth_modes = None
+    condition_names = None
+
+    def __init__(self, recipe: Recipe) -> None:
+        options = recipe.options
+        flight = load_flight_recipe(recipe.folder / options["flight"]["recipe"])
+        self.simulator = FlightSurfaces(Flight.from_recipe(flight), Offsets(**options["offsets"]))
+        self.K = 2
+        self.condition_shape = self.simulator.condition_shape
+        self.split_rows = dict(recipe.splits)
+        self.bounds = tuple(np.asarray(b, dtype=np.float32) for b in recipe.bounds)
+        self.geometry = self.simulator.geometry
+        self.label_names = {
+            "match_class": list(self.simulator.class_names),
+            "terrain": list(self.simulator.terrain_names),
+        }
+
+    def rows(self, split: str, start: int, stop: int, seed: np.random.SeedSequence) -> ShardRows:
+        r"""Matches ``stop - start`` landmarks from the stream ``seed``."""
+        draw = self.simulator.draw(np.random.default_rng(seed), stop - start)
+        labels = {"match_class": draw.match_class, "terrain": draw.terrain}
+        return ShardRows(
+            draw.condition, draw.residual, labels=labels, label_names=self.label_names
+        )
+
+
+def open_source(recipe: Recipe) -> RowSource:
+    r"""The row source a recipe names; an imported log, a terrain image or a flight's map is
+    read and validated here.
+
+    Raises:
+        InputError: The imported log, terrain image or flight recipe is unreadable or
+            invalid, or a flight's map would not fit in memory. The simulator rejects the
+            recipe's parameters.
     """
     if recipe.source == "import":
         return ImportedRows(recipe)
     try:
         if recipe.source == "trn-surface":
             return SurfaceRows(recipe)
+        if recipe.source == "trn-flight":
+            return FlightRows(recipe)
         return SimulatorRows(recipe)
-    except ValueError as error:
+    except (InputError, ValueError) as error:
         raise InputError(f"recipe {recipe.identifier}: {error}") from None

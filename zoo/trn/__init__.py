@@ -17,7 +17,8 @@ residual :math:`\epsilon` (true minus matched location, row then column). Per ro
    (:data:`CLASSES`).
 
 Steps 2 to 4 are :func:`match_landmarks`, which a flight simulator calls on patches of a whole
-map (:mod:`zoo.trn.flight`).
+map (:mod:`zoo.trn.flight`), and the ``trn-flight`` source on its landmarks, row by row
+(:mod:`zoo.trn.flight_surfaces`).
 
 With the defaults (:class:`TRNConfig`: 32 px template, 64 px window, true offsets within
 ±4 px, rotation within ±3°, scale within ±3%, the default terrain mix and camera effects) the

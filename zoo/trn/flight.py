@@ -26,7 +26,7 @@ function of the recipe, the frame and the prediction, and two estimators whose p
 coincide see identical observations).
 """
 
-__all__ = ["Flight", "Observation"]
+__all__ = ["Flight", "Observation", "scene_growth"]
 
 import dataclasses
 import math
@@ -35,6 +35,10 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.interpolate import CubicSpline
 
+from zoo.core.machine import available_memory
+from zoo.errors import InputError
+
+from .config import TRNConfig
 from .flight_recipe import FlightRecipe
 from .matching import CLASSES
 from .source import match_landmarks
@@ -153,7 +157,9 @@ class Flight:
         than one lap.
 
         Raises:
-            InputError: The recipe's map image cannot be read or is too small.
+            InputError: The recipe's map image cannot be read or is too small, or its
+                procedural map would need more memory than is available
+                (:meth:`TerrainMap.procedural_bytes`), refused before anything is allocated.
         """
         streams = np.random.SeedSequence(recipe.seed).spawn(6)
         rng = [np.random.default_rng(stream) for stream in streams[:5]]
@@ -162,6 +168,7 @@ class Flight:
         if settings.image is not None:
             terrain = TerrainMap.from_image(settings.image, recipe.min_map_size)
         else:
+            _check_memory(settings.size, settings.tile)
             terrain = TerrainMap.procedural(rng[0], settings.size, settings.tile, settings.terrain)
 
         P, W = config.patch_size, config.window_size
@@ -242,11 +249,7 @@ class Flight:
 
         points = self.landmarks[chosen]
         offset = np.tile(predicted - truth, (n, 1))
-        # The patch holds the window for offsets up to max_offset; each pixel of offset beyond
-        # it reaches (1 + scale)(cos + sin) pixels farther into the rotated, scaled scene.
-        excess = max(0.0, float(np.abs(offset[0]).max()) - config.max_offset)
-        theta = math.radians(config.rotation)
-        grow = math.ceil(excess * (1 + config.scale) * (math.cos(theta) + math.sin(theta)))
+        grow = scene_growth(config, offset)
         reference = crop(self.map.reference, points, P)
         scene = crop(self.map.scene, points, P + 2 * grow)
         match = match_landmarks(
@@ -256,6 +259,32 @@ class Flight:
         terrain = self.landmark_terrain[chosen]
         return Observation(
             match.condition, points, matches, match.match_class, terrain, match.residual
+        )
+
+
+def scene_growth(config: TRNConfig, offset: np.ndarray) -> int:
+    r"""The pixels a scene patch of side ``config.patch_size`` grows by on each side to hold
+    the windows of true offsets beyond ``config.max_offset``.
+
+    Arguments:
+        config: The matcher.
+        offset: The true offsets :math:`(n, 2)` of the patches, in pixels.
+    """
+    # The patch holds the window for offsets up to max_offset; each pixel of offset beyond
+    # it reaches (1 + scale)(cos + sin) pixels farther into the rotated, scaled scene.
+    excess = max(0.0, float(np.abs(offset).max(initial=0.0)) - config.max_offset)
+    theta = math.radians(config.rotation)
+    return math.ceil(excess * (1 + config.scale) * (math.cos(theta) + math.sin(theta)))
+
+
+def _check_memory(size: int, tile: int) -> None:
+    r"""Refuses a procedural map whose arrays would not fit in the available memory, where the
+    available memory can be read."""
+    needed, available = TerrainMap.procedural_bytes(size, tile), available_memory()
+    if available is not None and needed > available:
+        raise InputError(
+            f"[map] size {size} needs about {needed / 2**30:,.1f} GiB for its arrays, more "
+            f"than the {available / 2**30:,.1f} GiB available"
         )
 
 

@@ -10,6 +10,7 @@ __all__ = [
     "SurfaceDraw",
     "SurfaceSimulator",
     "match_landmarks",
+    "matcher_geometry",
     "training_offsets_caveat",
 ]
 
@@ -255,22 +256,40 @@ class SurfaceSimulator:
     def geometry(self) -> dict[str, object]:
         r"""Template, window and surface sizes, for the manifest."""
         config = self.config
-        return {
-            "template_size": config.template_size,
-            "window_size": config.window_size,
-            "search_range": config.window_size - config.template_size,
-            "surface_shape": [config.surface_size] * 2,
-            "condition_shape": list(self.condition_shape),
-            "patch_size": config.patch_size,
-            "max_offset": config.max_offset,
-            "near_fraction": config.near_fraction,
-            "near_offset": config.near_offset,
-            "recentring": "crop about the integer peak, padded with -1",
-            "residual": "true minus sub-pixel peak location (row, column), pixels",
-            "outlier_radius": OUTLIER_RADIUS,
-            "multi_peak_ratio": MULTI_PEAK_RATIO,
-            "strong_peak": STRONG_PEAK,
-        }
+        return matcher_geometry(
+            config, config.max_offset, config.near_fraction, config.near_offset
+        )
+
+
+def matcher_geometry(
+    config: TRNConfig, max_offset: float, near_fraction: float, near_offset: float
+) -> dict[str, object]:
+    r"""Template, window, surface and condition sizes, the true offsets and the classes'
+    thresholds of rows matched with ``config``: what a dataset's manifest records as its
+    ``geometry``.
+
+    Arguments:
+        config: The matcher's settings.
+        max_offset: Largest true offset per axis of the rows, in pixels.
+        near_fraction: Share of the rows whose offsets are drawn within ``near_offset``.
+        near_offset: Largest true offset per axis of those rows, in pixels.
+    """
+    return {
+        "template_size": config.template_size,
+        "window_size": config.window_size,
+        "search_range": config.window_size - config.template_size,
+        "surface_shape": [config.surface_size] * 2,
+        "condition_shape": [config.condition_size] * 2,
+        "patch_size": config.patch_size,
+        "max_offset": max_offset,
+        "near_fraction": near_fraction,
+        "near_offset": near_offset,
+        "recentring": "crop about the integer peak, padded with -1",
+        "residual": "true minus sub-pixel peak location (row, column), pixels",
+        "outlier_radius": OUTLIER_RADIUS,
+        "multi_peak_ratio": MULTI_PEAK_RATIO,
+        "strong_peak": STRONG_PEAK,
+    }
 
 
 def training_offsets_caveat(

@@ -27,6 +27,12 @@ from .terrain import TERRAINS, render_terrain
 
 # Tiles rendered at a time: a 640 px tile's temporaries take some 40 MB each.
 _CHUNK = 4
+# Peak bytes per map pixel of TerrainMap.procedural: reference and scene (float32), terrain
+# (int8), region (int32) and one float32 temporary of the displaced borders; and per pixel of
+# a chunk of rendered tiles, with their temporaries. Measured with tracemalloc at 1024 to
+# 8192 px, the estimate is 9-24% above the peak.
+_MAP_BYTES = 4 + 4 + 1 + 4 + 4
+_TILE_BYTES = 48
 # Candidate templates scored at a time by texture().
 _BATCH = 4096
 
@@ -120,6 +126,20 @@ class TerrainMap:
                     for layer, patches in zip((reference, scene), rendered, strict=True):
                         layer[rows, cols][mine] = patches[k][local][mine]
         return cls(reference, scene, kinds[region], TERRAINS)
+
+    @staticmethod
+    def procedural_bytes(size: int, tile: int = 512) -> int:
+        r"""About the most memory :meth:`procedural` holds at once, in bytes, an upper bound:
+        17 bytes a map pixel (the map's layers, its regions and a temporary of their borders)
+        and 48 bytes a pixel of the tiles rendered at a time.
+
+        Arguments:
+            size: The side of the map in pixels.
+            tile: The side of a terrain region in pixels.
+        """
+        side = tile + 2 * (tile // 8)
+        tiles = min(_CHUNK, math.ceil(size / tile) ** 2)
+        return _MAP_BYTES * size * size + _TILE_BYTES * tiles * side * side
 
     @classmethod
     def from_image(cls, path: Path, min_size: int = 1) -> "TerrainMap":
