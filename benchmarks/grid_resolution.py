@@ -22,8 +22,9 @@ from zoo.core.machine import describe_machine
 from zoo.core.run_folder import load_config
 from zoo.data import Dataset
 from zoo.metrics import conditional_hellinger, default_bins
+from zoo.metrics.scoring import TRUTH_KEYS
 from zoo.training.checkpoint import load_model
-from zoo.training.evaluate import TRUTH_KEYS, numpy_grid_log_prob, numpy_log_prob
+from zoo.training.evaluate import numpy_grid_log_prob, numpy_log_prob
 
 
 def main() -> None:

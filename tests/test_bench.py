@@ -10,6 +10,7 @@ from export_cases import exports
 from rich.console import Console
 
 from zoo.cli import run
+from zoo.core.run_folder import exported_run
 from zoo.export.bench import (
     FRAME_SAMPLES,
     FRAME_SURFACES,
@@ -147,15 +148,22 @@ def test_torch_column_is_skipped_without_the_run(exported, tmp_path):
     assert "is not here" in results["torch_skipped"] and results["torch"] is None
     assert all(row["batch1"]["torch"] is None for row in results["graphs"])
     assert "torch column skipped" in _text(results)
-    manifest["run"]["folder"] = exported["discretized"].manifest["run"]["folder"]
+    manifest["run"]["folder"] = str(
+        exported_run(exported["discretized"].folder, exported["discretized"].manifest)
+    )
     manifest["run"]["model_sha256"] = "0" * 64
     (folder / "manifest.json").write_text(json.dumps(manifest))
     assert "changed since the export" in bench(folder, seconds=0.01, memory=False)["torch_skipped"]
 
 
 def test_cli_writes_json_and_refuses_bad_input(exported, tmp_path, capsys):
-    folder = tmp_path / "fixed"
+    folder = tmp_path / "export" / "fixed"
     shutil.copytree(exported["fixed-gaussian"].folder, folder)
+    # A copied export's manifest names its run relative to the original folder.
+    shutil.copytree(
+        exported_run(exported["fixed-gaussian"].folder, exported["fixed-gaussian"].manifest),
+        exported_run(folder, exported["fixed-gaussian"].manifest),
+    )
     assert run(["bench", str(folder), "--seconds", "0.01", "--no-torch", "--threads-sweep"]) == 0
     out = capsys.readouterr().out
     assert "TRN" in out and "× one thread" in out

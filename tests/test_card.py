@@ -9,6 +9,7 @@ from export_cases import exports
 
 from zoo.cli import run
 from zoo.core.files import write_json
+from zoo.core.run_folder import exported_run
 from zoo.data import build_dataset
 from zoo.data.recipe import parse_recipe
 from zoo.errors import InputError
@@ -32,7 +33,7 @@ def scored(built, tmp_path):
     _, exported = built
     source = exported["gmm"]
     run_folder, export = tmp_path / "run", tmp_path / "export"
-    shutil.copytree(source.manifest["run"]["folder"], run_folder)
+    shutil.copytree(exported_run(source.folder, source.manifest), run_folder)
     shutil.copytree(source.folder, export)
     metrics = evaluate_run(run_folder, plots=False)
     write_json(export / "bench.json", bench(export, torch_eager=False, seconds=0.02))
@@ -78,7 +79,7 @@ def test_an_export_with_its_card_is_a_repository_that_still_loads(scored, tmp_pa
 def test_a_card_without_metrics_says_so(built, tmp_path):
     _, exported = built
     run_folder = tmp_path / "run"
-    shutil.copytree(exported["flow"].manifest["run"]["folder"], run_folder)
+    shutil.copytree(exported_run(exported["flow"].folder, exported["flow"].manifest), run_folder)
     (run_folder / "metrics.json").unlink(missing_ok=True)
     card = model_card(run_folder)
     assert "Not measured: run `zoo eval" in card and "type: nll" not in card
@@ -89,11 +90,11 @@ def test_bad_input_is_one_line_and_exit_2(built, tmp_path, capsys):
     _, exported = built
     gmm, flow = exported["gmm"], exported["flow"]
     with pytest.raises(InputError, match="holds flow.tiny-k2, not gmm.tiny-k2"):
-        model_card(gmm.manifest["run"]["folder"], flow.folder)
+        model_card(exported_run(gmm.folder, gmm.manifest), flow.folder)
     with pytest.raises(InputError, match="is not an export folder"):
-        model_card(gmm.manifest["run"]["folder"], tmp_path)
+        model_card(exported_run(gmm.folder, gmm.manifest), tmp_path)
     unfinished = tmp_path / "unfinished"
-    shutil.copytree(gmm.manifest["run"]["folder"], unfinished)
+    shutil.copytree(exported_run(gmm.folder, gmm.manifest), unfinished)
     state = json.loads((unfinished / "last.json").read_text())
     (unfinished / "last.json").write_text(json.dumps({**state, "epoch": 1, "stale_epochs": 0}))
     assert run(["card", str(unfinished), "--out", str(tmp_path / "card.md")]) == 2

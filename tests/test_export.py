@@ -13,6 +13,7 @@ import torch
 from export_cases import CASES, GRAPHS, exports
 
 from zoo.cli import run
+from zoo.core.run_folder import exported_run
 from zoo.errors import InputError
 from zoo.export import ParityError, export_run
 from zoo.export import exporter as exporting
@@ -145,7 +146,7 @@ def test_a_graph_that_differs_fails_the_export(exported, tmp_path, monkeypatch):
         return original(wrong, example, path, metadata)
 
     monkeypatch.setattr(exporting, "export_graph", export_wrong)
-    run_folder = exported["gaussian"].manifest["run"]["folder"]
+    run_folder = exported_run(exported["gaussian"].folder, exported["gaussian"].manifest)
     out = tmp_path / "export"
     with pytest.raises(ParityError, match="log_prob.onnx does not reproduce"):
         export_run(run_folder, out)
@@ -173,7 +174,7 @@ def test_a_sampler_that_picks_other_bins_fails_the_export(exported, tmp_path, mo
         return original(spec, example, path, metadata)
 
     monkeypatch.setattr(exporting, "export_graph", export_wrong)
-    run_folder = exported["discretized"].manifest["run"]["folder"]
+    run_folder = exported_run(exported["discretized"].folder, exported["discretized"].manifest)
     with pytest.raises(ParityError, match="sample.onnx does not reproduce"):
         export_run(run_folder, tmp_path / "export")
 
@@ -197,7 +198,9 @@ def test_ties_are_resolved_draw_by_draw_and_nothing_else():
 
 @pytest.mark.slow
 def test_reexport_replaces_the_folder(exported, tmp_path, capsys):
-    run_folder = exported["fixed-gaussian"].manifest["run"]["folder"]
+    run_folder = exported_run(
+        exported["fixed-gaussian"].folder, exported["fixed-gaussian"].manifest
+    )
     out = tmp_path / "fixed"
     shutil.copytree(exported["fixed-gaussian"].folder, out)
     (out / "stale.txt").write_text("from an earlier export")
@@ -207,7 +210,9 @@ def test_reexport_replaces_the_folder(exported, tmp_path, capsys):
 
 
 def test_bad_input_is_refused(exported, tmp_path, capsys):
-    run_folder = exported["fixed-gaussian"].manifest["run"]["folder"]
+    run_folder = str(
+        exported_run(exported["fixed-gaussian"].folder, exported["fixed-gaussian"].manifest)
+    )
     with pytest.raises(InputError, match="not a trained run folder"):
         export_run(tmp_path, tmp_path / "x")
     foreign = tmp_path / "foreign"

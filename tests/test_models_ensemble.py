@@ -12,15 +12,17 @@ from export_cases import CASES, exports
 from scipy.stats import multivariate_normal
 
 from zoo.cli import run
+from zoo.core.run_folder import exported_run
 from zoo.data import Dataset
 from zoo.errors import InputError
 from zoo.export import export_run
+from zoo.metrics.scoring import EPISTEMIC, metrics_table
 from zoo.models.ensemble import GaussianEnsemble
 from zoo.registry.card import write_model_card
 from zoo.runtime import DensityModel
 from zoo.training.checkpoint import load_model
 from zoo.training.ensemble import fit_weights, make_ensemble
-from zoo.training.evaluate import EPISTEMIC, epistemic_scores, evaluate_run, metrics_table
+from zoo.training.evaluate import epistemic_scores, evaluate_run
 
 
 @pytest.fixture(scope="module")
@@ -29,7 +31,7 @@ def built(tmp_path_factory):
 
 
 def _run(built, case):
-    return built[1][case].manifest["run"]["folder"]
+    return exported_run(built[1][case].folder, built[1][case].manifest)
 
 
 @pytest.fixture(scope="module")

@@ -13,6 +13,7 @@ import torch
 from export_cases import CASES, exports, rewrite_manifest
 from scipy import stats
 
+from zoo.core.run_folder import exported_run
 from zoo.data import Dataset
 from zoo.errors import ChecksumError, InputError
 from zoo.export.wrappers import PARAMS
@@ -36,7 +37,7 @@ def _pair(built, case):
     r"""The runtime model, the torch model and held-out test rows of a case."""
     folders, exported = built
     runtime = DensityModel.load(exported[case].folder)
-    network = load_model(exported[case].manifest["run"]["folder"])
+    network = load_model(exported_run(exported[case].folder, exported[case].manifest))
     test = Dataset.open(folders[CASES[case][0]]).split("test").load()
     x, eps = test["condition"][:40], test["residual"][:40].copy()
     eps[::5] = 4.5  # beyond the bounds [-4, 4]: -inf for the discretized family
@@ -309,7 +310,7 @@ def test_bad_export_folders_are_refused(built, tmp_path):
         DensityModel.load(folder)
     _one_line(error.value)
 
-    run_folder = built[1]["gmm"].manifest["run"]["folder"]
+    run_folder = exported_run(built[1]["gmm"].folder, built[1]["gmm"].manifest)
     with pytest.raises(InputError, match="not an export folder \\(no manifest.json\\)"):
         DensityModel.load(run_folder)
     with pytest.raises(InputError, match="not a directory"):
@@ -429,7 +430,10 @@ def test_an_export_without_its_dataset_records_no_range(built, tmp_path, capsys)
     from zoo.cli import run
 
     run_folder = tmp_path / "run"
-    shutil.copytree(built[1]["fixed-gaussian"].manifest["run"]["folder"], run_folder)
+    shutil.copytree(
+        exported_run(built[1]["fixed-gaussian"].folder, built[1]["fixed-gaussian"].manifest),
+        run_folder,
+    )
     config = json.loads((run_folder / "config.json").read_text())
     config["dataset"]["folder"] = str(tmp_path / "moved")
     (run_folder / "config.json").write_text(json.dumps(config))

@@ -245,8 +245,9 @@ def test_a_fixed_family_fits_the_same_residuals_streamed(sharded, tmp_path):
 @pytest.mark.slow
 def test_eval_reads_the_split_shard_by_shard_as_if_whole(sharded, tmp_path):
     from zoo.metrics import evaluate
+    from zoo.metrics.scoring import TRUTH_KEYS
     from zoo.training.checkpoint import load_model
-    from zoo.training.evaluate import TRUTH_KEYS, evaluate_run, numpy_log_prob, split_log_prob
+    from zoo.training.evaluate import evaluate_run, numpy_log_prob, split_log_prob
 
     run = train(sharded, "gmm", out=tmp_path / "run", config=STREAMED, progress=False).folder
     metrics = evaluate_run(run, plots=False, calibration_rows=300)

@@ -15,6 +15,7 @@ import pytest
 from export_cases import CASES, exports, rewrite_manifest
 from scipy import stats
 
+from zoo.core.run_folder import exported_run
 from zoo.data import Dataset
 from zoo.errors import InputError
 from zoo.export import unfamiliarity as unf
@@ -610,7 +611,7 @@ def test_upgrade_slices_an_ensembles_features_as_the_export_does(built, tmp_path
     # An ensemble's export fits one mixture per member on its own features; an upgrade,
     # without the run, must find the same slices from the manifest, or refuse where it
     # cannot: members unlike each other, whose widths the manifest does not record.
-    runs = [built[1][case].manifest["run"]["folder"] for case in members]
+    runs = [exported_run(built[1][case].folder, built[1][case].manifest) for case in members]
     model = load_model(make_ensemble(runs, tmp_path / "ensemble").folder)
     encode = {"outputs": [{"name": "features", "shape": ["batch", model.features]}]}
     manifest = {

@@ -149,10 +149,30 @@ def train_command(
     coupling: Annotated[
         str | None, typer.Option(help="flow, K ≥ 2: affine (RealNVP) or spline couplings.")
     ] = None,
+    init: Annotated[
+        str | None,
+        typer.Option(
+            help="Start from this model's weights: a run folder, an export folder or a "
+            "registry name of the same family and shapes (fine-tuning)."
+        ),
+    ] = None,
+    standardisation: Annotated[
+        str,
+        typer.Option(help="With --init: keep the model's input standardisation, or refit it."),
+    ] = "keep",
+    registry: Annotated[
+        str | None, typer.Option(help="Registry of --init names [$ZOO_REGISTRY, else shipped].")
+    ] = None,
     root: RootOption = Path("datasets"),
 ) -> None:
-    r"""Train a model family on a built dataset (torchrun-ready)."""
+    r"""Train a model family on a built dataset (torchrun-ready), or fine-tune a trained one."""
     from zoo.training.train import TrainConfig, train
+
+    parent = None
+    if init is not None:
+        from zoo.export.parent import load_parent
+
+        parent = load_parent(init, registry)
 
     options = {
         "width": width,
@@ -180,6 +200,8 @@ def train_command(
         resume=resume,
         root=root,
         workers=loader_workers,
+        parent=parent,
+        standardisation=standardisation,
     )
     how = "stopped early" if result.stopped_early else "finished"
     console.print(
@@ -190,18 +212,43 @@ def train_command(
 
 @app.command("eval")
 def eval_command(
-    run: Annotated[Path, typer.Argument(help="A run folder written by zoo train.")],
-    data: Annotated[str | None, typer.Option(help="Dataset [the one trained on].")] = None,
+    models: Annotated[
+        list[str],
+        typer.Argument(
+            help="Run folders, export folders or registry names (NAME[@VERSION]); two or more "
+            "are compared row by row against the first."
+        ),
+    ],
+    data: Annotated[str | None, typer.Option(help="Dataset [the first model's].")] = None,
     split: Annotated[str, typer.Option(help="train, val or test.")] = "test",
+    out: Annotated[
+        Path | None,
+        typer.Option(
+            help="Folder of the metrics [a run: itself; an export: evals/<model>.<data>.<split>; "
+            "several: evals/<data>.<split>]."
+        ),
+    ] = None,
     json: Annotated[Path | None, typer.Option("--json", help="Also write metrics here.")] = None,
+    registry: Annotated[
+        str | None, typer.Option(help="Registry of names [$ZOO_REGISTRY, else the shipped one].")
+    ] = None,
     root: RootOption = Path("datasets"),
 ) -> None:
-    r"""Score a trained run: NLL, gap to the true density, Hellinger, calibration, PNGs."""
-    from zoo.training.evaluate import evaluate_run, metrics_table
+    r"""Score models on a dataset: NLL by match class and terrain, gap to the true density,
+    Hellinger, calibration, PNGs; an export is scored without torch."""
+    from zoo.core.files import write_json
+    from zoo.metrics.scoring import comparison_tables, metrics_table
+    from zoo.training.scoring import evaluate_models
 
-    metrics = evaluate_run(run, data=data, split=split, json_path=json, root=root)
-    console.print(metrics_table(metrics))
-    console.print(f"wrote {run / 'metrics.json'}")
+    scored = evaluate_models(models, data=data, split=split, out=out, root=root, registry=registry)
+    if scored.comparison is None:
+        console.print(metrics_table(scored.metrics[0]))
+    else:
+        for table in comparison_tables(scored.metrics, scored.comparison):
+            console.print(table)
+    if json is not None:
+        write_json(json, scored.summary)
+    console.print(f"wrote {scored.folder}")
 
 
 @app.command("export")
@@ -502,7 +549,8 @@ def quickstart(
     from zoo.data.info import summary_table
     from zoo.export import export_run, parity_table
     from zoo.export.bench import bench, bench_table
-    from zoo.training.evaluate import evaluate_run, metrics_table
+    from zoo.metrics.scoring import metrics_table
+    from zoo.training.evaluate import evaluate_run
     from zoo.training.train import TrainConfig, train
 
     result = build_dataset(load_recipe(recipe), root=out / "datasets", workers=2, cards_dir=None)

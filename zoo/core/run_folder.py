@@ -15,11 +15,15 @@ __all__ = [
     "LOG",
     "METRICS",
     "MODEL",
+    "exported_run",
     "load_config",
+    "relative_run",
+    "trained_on",
     "training_finished",
 ]
 
 import json
+import os
 from pathlib import Path
 from typing import Any
 
@@ -72,3 +76,24 @@ def training_finished(folder: Path) -> bool:
     return (
         state["epoch"] >= training["max_epochs"] or state["stale_epochs"] >= training["patience"]
     )
+
+
+def relative_run(run: Path, export: Path) -> str:
+    r"""The path an export's manifest keeps of its run folder: relative to the export folder,
+    so that it names no folder of the machine that built it."""
+    return os.path.relpath(Path(run).resolve(), Path(export).resolve())
+
+
+def exported_run(export: Path, manifest: dict[str, Any]) -> Path | None:
+    r"""The run folder an export came from, as its manifest records it (relative to the export
+    folder, or absolute in manifests of earlier versions); ``None`` where none is recorded."""
+    folder = manifest.get("run", {}).get("folder")
+    return None if folder is None else Path(export) / folder
+
+
+def trained_on(config: dict[str, Any]) -> str | Path:
+    r"""The dataset a run was trained on: the folder it was read from, or its
+    ``name@version`` (under the caller's datasets folder) where that folder is gone: a run
+    copied from another machine."""
+    folder = Path(config["dataset"]["folder"])
+    return folder if folder.is_dir() else config["dataset"]["identifier"]

@@ -44,6 +44,7 @@ import zoo
 from zoo.runtime.condition_range import MARGIN
 from zoo.errors import InputError
 from zoo.core.files import sha256_file
+from zoo.core.run_folder import exported_run
 from zoo.core.machine import describe_machine
 from zoo.runtime import DensityModel, timings
 
@@ -74,10 +75,10 @@ gaussian, gmm, sged-mixture and flow families on vector conditions (µs), onnxru
 speed-up over torch eager at batch 1, and the TRN frame (ms)."""
 
 
-def _torch_model(manifest: dict[str, Any]) -> tuple[Any, str]:
+def _torch_model(export: Path, manifest: dict[str, Any]) -> tuple[Any, str]:
     r"""The torch model an export came from, or None and why not."""
-    folder = manifest.get("run", {}).get("folder")
-    weights = Path(folder) / "model.safetensors" if folder else None
+    folder = exported_run(export, manifest)
+    weights = folder / "model.safetensors" if folder else None
     if weights is None or not weights.is_file():
         return None, f"the run folder {folder} is not here"
     if sha256_file(weights) != manifest["run"].get("model_sha256"):
@@ -89,7 +90,7 @@ def _torch_model(manifest: dict[str, Any]) -> tuple[Any, str]:
     except ImportError:
         return None, "torch is not installed"
     try:
-        return load_model(Path(folder)), f"torch {torch.__version__} eager"
+        return load_model(folder), f"torch {torch.__version__} eager"
     except InputError as error:
         return None, f"the run folder cannot be loaded: {error}"
 
@@ -304,7 +305,7 @@ def bench(
     conditions = _held_out_conditions(model)
     if conditions is None:
         model.out_of_range_policy = "ignore"
-    network, torch_note = _torch_model(model.manifest) if torch_eager else (None, "not asked for")
+    network, torch_note = _torch_model(model.folder, model.manifest) if torch_eager else (None, "not asked for")
     with _torch_threads(threads) if network is not None else contextlib.nullcontext():
         graphs, trn_frame = _measure(model, network, seconds, conditions, frames)
     results = {

@@ -274,7 +274,7 @@ def export_run(run: Path, out: Path | None = None) -> ExportResult:
     config = load_config(run)
     model = load_model(run)
     out = Path(out) if out is not None else Path("export") / config["model_id"]
-    entry = model_entry(model, config, run, sha256_file(run / MODEL), OPSET)
+    entry = model_entry(model, config, run, out, sha256_file(run / MODEL), OPSET)
     data = training_data(config)
     entry["condition_range"] = condition_range(data, model.spec.is_image)
     # The float64 twin is the reference that parity judges both float32 evaluations by.

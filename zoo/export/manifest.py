@@ -24,6 +24,7 @@ from typing import Any
 from rich.table import Table
 
 import zoo
+from zoo.core.run_folder import relative_run
 from zoo.export.wrappers import GraphSpec, TensorSpec
 from zoo.models import DensityModel
 from zoo.runtime.model import EXPORT_FORMAT, MANIFEST
@@ -52,9 +53,15 @@ def _geometry(dataset: dict[str, Any]) -> dict[str, Any]:
 
 
 def model_entry(
-    model: DensityModel, config: dict[str, Any], run: Path, model_sha256: str, opset: int
+    model: DensityModel,
+    config: dict[str, Any],
+    run: Path,
+    out: Path,
+    model_sha256: str,
+    opset: int,
 ) -> dict[str, Any]:
-    r"""The model part of the manifest (everything but ``graphs``)."""
+    r"""The model part of the manifest (everything but ``graphs``) of run ``run`` exported to
+    ``out``; a fine-tuned run's parent (``init``) is kept with it."""
     dataset = config.get("dataset", {})
     return {
         "format": EXPORT_FORMAT,
@@ -73,7 +80,8 @@ def model_entry(
             },
             **_geometry(dataset),
         },
-        "run": {"folder": str(Path(run).resolve()), "model_sha256": model_sha256},
+        "run": {"folder": relative_run(run, out), "model_sha256": model_sha256},
+        "init": config.get("init"),
         "opset": opset,
         "producer": {
             "aleatoric-zoo": zoo.__version__,

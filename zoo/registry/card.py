@@ -207,6 +207,14 @@ def model_card(run: Path, export: Path | None = None) -> str:
         *_details(family, config, training),
         f"- Weights: {_parameters(run / MODEL):,} in `{MODEL}` (safetensors)",
     ]
+    parent = config.get("init")
+    if parent:
+        version = f"@{parent['version']}" if parent["version"] else ""
+        lines.append(
+            f"- Fine-tuned from `{parent['model_id']}{version}` (weights sha256 "
+            f"`{parent['sha256'][:12]}…`), its input standardisation "
+            f"{'kept' if parent['standardisation'] == 'keep' else 'refitted to this data'}"
+        )
     if trained and family == "ensemble":
         lines.append(f"- Validation NLL {trained[-1]['val_nll']:.4f} nats")
     elif trained:

@@ -1,11 +1,9 @@
-r"""``zoo eval``: a trained run scored on a dataset split, against the true density if known."""
+r"""``zoo eval`` of a trained run: its torch model as a :class:`~zoo.metrics.scoring.Scorer`."""
 
 __all__ = [
-    "EPISTEMIC",
-    "TRUTH_KEYS",
+    "RunScorer",
     "epistemic_scores",
     "evaluate_run",
-    "metrics_table",
     "numpy_grid_log_prob",
     "numpy_log_prob",
     "numpy_sample",
@@ -14,34 +12,19 @@ __all__ = [
 
 from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import torch
 
 from zoo.core.claim import claim
-from zoo.core.files import write_json
-from zoo.core.run_folder import METRICS, load_config
+from zoo.core.run_folder import load_config, trained_on
 from zoo.data import Dataset
 from zoo.errors import InputError
-from zoo.metrics import epistemic_summary, evaluate
 from zoo.metrics.sampled import DEFAULT_SAMPLES
+from zoo.metrics.scoring import EPISTEMIC_SAMPLES, ROWS_PER_PASS, evaluate_scorer
 from zoo.models import DensityModel
 from zoo.training.checkpoint import load_model
-
-if TYPE_CHECKING:
-    from rich.table import Table
-
-TRUTH_KEYS = ("weight", "loc", "scale", "skew", "kurtosis", "rotation", "log_prob")
-
-EPISTEMIC = "epistemic.npy"
-r"""An ensemble's epistemic score of every row of the split ``zoo eval`` scored, in its order."""
-EPISTEMIC_SAMPLES = 64
-# Rows per forward pass: the discretized family holds every bin's activations for each row.
-ROWS_PER_PASS = 4096
-HEAD_ROWS = 2000
-r"""The first rows of a split whose conditions are kept whole: those the grid and sampled metrics
-score by default (:func:`zoo.metrics.evaluate`) and the density figure draws."""
 
 
 def _tensor(array: np.ndarray) -> torch.Tensor:
@@ -119,6 +102,31 @@ def _epistemic(
     return torch.cat(parts).double().numpy()
 
 
+class RunScorer:
+    r"""A run folder's model, scored through torch.
+
+    Arguments:
+        run: A folder written by ``zoo train`` or ``zoo ensemble``.
+    """
+
+    def __init__(self, run: Path) -> None:
+        config = load_config(run)
+        self.model = load_model(run)
+        self.model_id = config["model_id"]
+        self.family = config["family"]
+        self.K = self.model.K
+        self.condition_shape = tuple(self.model.spec.condition_shape)
+        self.log_prob = numpy_log_prob(self.model)
+        self.grid_log_prob = numpy_grid_log_prob(self.model)
+        self.sample = numpy_sample(self.model)
+
+    def epistemic(self, samples: int, seed: int) -> Callable[[np.ndarray], np.ndarray] | None:
+        if not hasattr(self.model, "epistemic"):
+            return None
+        generator = torch.Generator().manual_seed(seed)
+        return lambda condition: _epistemic(self.model, condition, samples, generator)
+
+
 def evaluate_run(
     run: Path,
     data: str | Path | None = None,
@@ -131,10 +139,8 @@ def evaluate_run(
     samples: int = DEFAULT_SAMPLES,
     epistemic_samples: int = EPISTEMIC_SAMPLES,
 ) -> dict[str, Any]:
-    r"""Scores a run folder on a split and writes ``metrics.json`` (and PNGs) into it.
-
-    An ensemble's metrics also hold its epistemic score (:func:`epistemic_scores`) over the
-    rows and per value of each label; every row's score goes to ``epistemic.npy``.
+    r"""Scores a run folder on a split and writes ``metrics.json``, ``log_prob.npy`` (and
+    PNGs) into it (:func:`zoo.metrics.scoring.evaluate_scorer`).
 
     Arguments:
         run: A folder written by ``zoo train``.
@@ -153,114 +159,13 @@ def evaluate_run(
     """
     run = Path(run)
     config = load_config(run)
+    dataset = Dataset.open(data if data is not None else trained_on(config), root)
     with claim(run, "zoo eval"):
-        return _evaluate(
-            run, config, data, split, json_path, plots, root, calibration_bins,
+        metrics, _ = evaluate_scorer(
+            RunScorer(run), dataset, run, split, json_path, plots, calibration_bins,
             calibration_rows, samples, epistemic_samples,
         )  # fmt: skip
-
-
-def _evaluate(
-    run: Path,
-    config: dict[str, Any],
-    data: str | Path | None,
-    split: str,
-    json_path: Path | None,
-    plots: bool,
-    root: Path,
-    calibration_bins: int | None,
-    calibration_rows: int | None,
-    samples: int,
-    epistemic_samples: int,
-) -> dict[str, Any]:
-    model = load_model(run)
-    dataset = Dataset.open(data if data is not None else config["dataset"]["folder"], root=root)
-    if dataset.K != model.K or dataset.condition_shape != model.spec.condition_shape:
-        raise InputError(
-            f"{dataset.identifier} has K = {dataset.K} and conditions {dataset.condition_shape}, "
-            f"but {run} models K = {model.K} and conditions {model.spec.condition_shape}"
-        )
-    names = dataset.label_names
-    head = max(HEAD_ROWS, calibration_rows or 0)
-    arrays = _read_split(model, dataset, split, head, epistemic_samples)
-    truth = {key: arrays[key] for key in TRUTH_KEYS} if dataset.has_truth else None
-    log_prob, grid_fn = numpy_log_prob(model), numpy_grid_log_prob(model)
-    labels = {label: arrays[label] for label in names}
-    metrics = evaluate(
-        log_prob,
-        arrays["condition"],
-        arrays["residual"],
-        dataset.bounds,
-        truth=truth,
-        grid_fn=grid_fn,
-        labels=labels,
-        label_names=names,
-        sample_fn=numpy_sample(model),
-        samples=samples,
-        calibration_bins=calibration_bins,
-        calibration_rows=calibration_rows,
-        log_prob=arrays["log_prob_model"],
-    )
-    metrics = {
-        "model_id": config["model_id"],
-        "family": config["family"],
-        "dataset": dataset.identifier,
-        "split": split,
-        **metrics,
-    }
-    if "epistemic" in arrays:
-        scores = arrays["epistemic"]
-        np.save(run / EPISTEMIC, scores)
-        metrics["epistemic"] = {
-            "samples": epistemic_samples,
-            **epistemic_summary(scores, labels, names),
-        }
-    write_json(run / METRICS, metrics)
-    if json_path is not None:
-        write_json(Path(json_path), metrics)
-    if plots and model.K <= 2:
-        from zoo.metrics.plots import plot_calibration, plot_densities
-
-        if metrics.get("calibration"):
-            plot_calibration(metrics["calibration"], run / "calibration.png")
-        plot_densities(
-            log_prob,
-            arrays["condition"],
-            dataset.bounds,
-            run / "densities.png",
-            truth=truth,
-            grid_fn=grid_fn,
-        )
     return metrics
-
-
-def _read_split(
-    model: DensityModel, dataset: Dataset, split: str, head: int, epistemic_samples: int
-) -> dict[str, np.ndarray]:
-    r"""Reads a split one shard at a time, so that memory is a shard's whatever the split's
-    size: the model's log-density of every row (``log_prob_model``), an ensemble's epistemic
-    score of every row (``epistemic``), the truth and labels of every row, and the conditions
-    and residuals of the first ``head`` rows."""
-    log_prob = numpy_log_prob(model)
-    generator = torch.Generator().manual_seed(0)
-    ensemble = hasattr(model, "epistemic")
-    parts: dict[str, list[np.ndarray]] = {}
-    kept = 0
-    names = dataset.label_names
-    for shard in dataset.split(split).batches(truth=dataset.has_truth, labels=bool(names)):
-        condition, residual = shard.pop("condition"), shard.pop("residual")
-        shard["log_prob_model"] = log_prob(condition, residual)
-        if ensemble:
-            shard["epistemic"] = _epistemic(model, condition, epistemic_samples, generator)
-        if kept < head:
-            shard["condition"], shard["residual"] = (
-                condition[: head - kept],
-                residual[: head - kept],
-            )
-            kept += len(shard["residual"])
-        for key, value in shard.items():
-            parts.setdefault(key, []).append(value)
-    return {key: np.concatenate(values) for key, values in parts.items()}
 
 
 def split_log_prob(model: DensityModel, dataset: Dataset, split: str) -> np.ndarray:
@@ -272,38 +177,3 @@ def split_log_prob(model: DensityModel, dataset: Dataset, split: str) -> np.ndar
             for shard in dataset.split(split).batches()
         ]
     )
-
-
-def metrics_table(metrics: dict[str, Any]) -> "Table":
-    r"""The printed summary of :func:`evaluate_run`'s metrics."""
-    from rich.table import Table
-
-    nll = metrics["nll"]
-    table = Table(title=f"{metrics['model_id']} on {metrics['dataset']} ({metrics['split']})")
-    table.add_column("metric", style="bold")
-    table.add_column("value", justify="right")
-
-    def row(name: str, value: float | None, error: float | None = None) -> None:
-        if value is not None:
-            table.add_row(name, f"{value:.4f}" + (f" ± {error:.4f}" if error is not None else ""))
-
-    if nll["out_of_bounds_fraction"] > 0:
-        row("NLL (in-bounds rows, nats)", nll["nll_finite"], nll["nll_finite_se"])
-        table.add_row("out-of-bounds rows (log p = -inf)", f"{nll['out_of_bounds_fraction']:.4%}")
-    else:
-        row("NLL (nats)", nll["nll"], nll["nll_se"])
-    row("true-density NLL", nll.get("true_nll_finite"), nll.get("true_nll_finite_se"))
-    row("paired gap NLL - true", nll.get("gap"), nll.get("gap_se"))
-    if metrics.get("hellinger"):
-        row("Hellinger to the truth", metrics["hellinger"]["mean"], metrics["hellinger"]["se"])
-    if metrics.get("marginal_hellinger"):
-        row("marginal Hellinger", metrics["marginal_hellinger"]["value"])
-    if metrics.get("calibration"):
-        row("calibration error (ECE)", metrics["calibration"]["ece"])
-    if metrics.get("epistemic"):
-        row("epistemic score (nats)", metrics["epistemic"]["mean"], metrics["epistemic"]["se"])
-        for label, values in metrics["epistemic"].get("by_label", {}).items():
-            for name, summary in values.items():
-                row(f"  {label} {name}", summary["mean"], summary["se"])
-    table.add_row("rows", f"{nll['rows']:,}")
-    return table

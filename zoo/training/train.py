@@ -38,6 +38,7 @@ from zoo.errors import InputError
 from zoo.models import DataSpec, DensityModel, family_class
 from zoo.models.base import block_rows
 from zoo.training.checkpoint import load_state, save_model, save_state
+from zoo.training.initial import STANDARDISATIONS, Parent
 from zoo.training.input import MemoryRows, StreamedRows, split_bytes, split_files
 
 Rows = MemoryRows | StreamedRows
@@ -274,6 +275,8 @@ def train(
     progress: bool = True,
     model_id: str | None = None,
     workers: int = 0,
+    parent: Parent | None = None,
+    standardisation: str = "keep",
 ) -> TrainResult:
     r"""Trains one family on a built dataset and writes its run folder.
 
@@ -289,10 +292,15 @@ def train(
         model_id: The run's name in cards and exports; defaults to ``<family>.<dataset name>``.
         workers: Processes reading a streamed split ahead of each stream; they do not change
             what is read.
+        parent: A trained model to start from (:func:`zoo.export.parent.load_parent` reads a
+            run folder, an export folder or a registry name), of the same family,
+            hyperparameters, residual dimension, bounds and condition shape as this training's.
+        standardisation: With ``parent``, one of :data:`zoo.training.initial.STANDARDISATIONS`.
 
     Raises:
         InputError: Unknown family or option, a dataset that cannot be read, a run folder that
-            exists (without ``resume``) or was trained with other settings.
+            exists (without ``resume``) or was trained with other settings, a ``parent`` that
+            does not fit.
         TrainingDiverged: The loss became non-finite.
     """
     if family == "ensemble":
@@ -301,11 +309,13 @@ def train(
     data = Dataset.open(dataset, root=root)
     model_id = model_id or f"{family}.{data.manifest['name']}"
     folder = Path(out) if out is not None else Path("runs") / model_id
+    spec = DataSpec.from_manifest(data.manifest)
+    if parent is not None:
+        _check_parent(parent, family, spec, hyperparameters or {}, standardisation)
+        hyperparameters = parent.model.hyperparameters()
     torch.manual_seed(config.seed)
     try:
-        model = family_class(family)(
-            DataSpec.from_manifest(data.manifest), **(hyperparameters or {})
-        )
+        model = family_class(family)(spec, **(hyperparameters or {}))
     except (TypeError, ValueError) as error:
         raise InputError(f"cannot build family {family!r}: {error}") from None
     if workers < 0:
@@ -322,9 +332,47 @@ def train(
             stack.callback(val_rows.close)
         run_config = _run_config(data, family, model, config, model_id)
         run_config["training"]["rows_outside_bounds_dropped"] = dropped
+        if parent is not None:
+            parent.initialise(model, train_rows, standardisation, eval_batch(spec.condition_shape))
+            run_config["init"] = {**parent.record, "standardisation": standardisation}
         return _fit(
             folder, model, train_rows, val_rows, config, run_config, resume, rank, world, progress
         )
+
+
+def _check_parent(
+    parent: Parent,
+    family: str,
+    spec: DataSpec,
+    hyperparameters: dict[str, Any],
+    standardisation: str,
+) -> None:
+    r"""Refuses a parent of another family, options or data than this training's."""
+    if standardisation not in STANDARDISATIONS:
+        raise InputError(
+            f"standardisation must be one of {', '.join(STANDARDISATIONS)}, "
+            f"got {standardisation!r}"
+        )
+    init = parent.record["model"]
+    if parent.record["family"] != family:
+        raise InputError(
+            f"--init {init} is a {parent.record['family']} model, not {family}: fine-tune it "
+            f"with --family {parent.record['family']}"
+        )
+    if not parent.model.trainable:
+        raise InputError(f"--init {init} is fitted, not trained: train the {family} anew")
+    own = parent.model.hyperparameters()
+    for key, value in hyperparameters.items():
+        if own.get(key) != value:
+            raise InputError(f"--init {init} has {key} {own.get(key)!r}, not {value!r}")
+    theirs = parent.model.spec
+    for what, mine, its in (
+        ("K", spec.K, theirs.K),
+        ("conditions", tuple(spec.condition_shape), tuple(theirs.condition_shape)),
+        ("bounds", (spec.lower, spec.upper), (tuple(theirs.lower), tuple(theirs.upper))),
+    ):
+        if tuple(np.ravel(mine)) != tuple(np.ravel(its)):
+            raise InputError(f"--init {init} has {what} {its}, but the dataset has {mine}")
 
 
 def _fit(
