@@ -40,6 +40,7 @@ nav:
       - Deployment: deployment.md
       - In the loop: estimators.md
       - Adapters: adapters.md
+      - Your own map: your-own-map.md
       - Errors and stops: errors.md
   - Results:
       - The paper's tables: tables.md

@@ -4,6 +4,7 @@ import dataclasses
 import hashlib
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import onnx
@@ -12,6 +13,7 @@ import pytest
 import torch
 from export_cases import CASES, GRAPHS, exports
 
+import zoo
 from zoo.cli import run
 from zoo.core.run_folder import exported_run
 from zoo.errors import InputError
@@ -43,8 +45,14 @@ def test_graphs_manifest_and_metadata(exported, case):
     graphs = {*GRAPHS[family], *(f"{g}.onnx" for g in GRAPHS[family])}
     assert files == {"manifest.json", "weights.bin", *graphs}
     assert manifest["format"] == "aleatoric-zoo/export/3"
+    # No folder of the exporting machine: the run is named relative to the export, and the
+    # exporter's stack traces of the source files are gone from the graphs.
+    assert not Path(manifest["run"]["folder"]).is_absolute()
+    assert (result.folder / manifest["run"]["folder"] / "config.json").is_file()
+    machine = [str(Path(zoo.__file__).parent.parent).encode(), str(result.folder.parent).encode()]
     for name, entry in manifest["graphs"].items():
         path = result.folder / entry["file"]
+        assert not any(folder in path.read_bytes() for folder in machine)
         assert hashlib.sha256(path.read_bytes()).hexdigest() == entry["sha256"]
         model = onnx.load(str(path))
         onnx.checker.check_model(model, full_check=True)

@@ -75,8 +75,25 @@ def export_graph(
         )
     model, _ = expand_two_sided_broadcasts(program.model_proto)
     model, _ = exact_sigmoids(model)
+    _strip_traces(model)
     onnx.helper.set_model_props(model, dict(metadata))
     model.doc_string = f"aleatoric-zoo {spec.name} graph"
     onnx.checker.check_model(model, full_check=True)
     onnx.save_model(model, str(path))
     return model
+
+
+def _strip_traces(model: onnx.ModelProto) -> None:
+    r"""Drops what the exporter keeps of each node's origin (its Python stack trace, module
+    path and doc string): it names source files of the machine that exported the graph."""
+    graphs = [model.graph]
+    while graphs:
+        graph = graphs.pop()
+        for node in graph.node:
+            del node.metadata_props[:]
+            node.doc_string = ""
+            graphs += [attribute.g for attribute in node.attribute if attribute.HasField("g")]
+    for function in model.functions:
+        for node in function.node:
+            del node.metadata_props[:]
+            node.doc_string = ""
