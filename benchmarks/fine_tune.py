@@ -27,6 +27,7 @@ import json  # noqa: E402
 import sys  # noqa: E402
 from pathlib import Path  # noqa: E402
 
+import numpy as np  # noqa: E402
 from rich.console import Console  # noqa: E402
 from rich.table import Table  # noqa: E402
 
@@ -39,7 +40,7 @@ from zoo.data import Dataset, build_dataset, load_recipe  # noqa: E402
 from zoo.estimators import FilterSettings, load_flight_recipe  # noqa: E402
 from zoo.export import export_run  # noqa: E402
 from zoo.export.parent import load_parent  # noqa: E402
-from zoo.metrics.scoring import comparison_tables  # noqa: E402
+from zoo.metrics.scoring import LOG_PROB, comparison_tables  # noqa: E402
 from zoo.training.scoring import evaluate_models  # noqa: E402
 from zoo.training.train import TrainConfig, train  # noqa: E402
 
@@ -55,7 +56,7 @@ TUNES = {
     "refit": ("refit", 1e-3),
     "keep-lr3e-4": ("keep", 3e-4),
 }
-SEEDS = [8611, 8612, 8613]
+SEEDS = list(range(8611, 8621))
 
 
 def dataset() -> Dataset:
@@ -140,6 +141,13 @@ def report(data: Dataset, console: Console) -> None:
     for printed in comparison_tables(scored.metrics, scored.comparison):
         console.print(printed)
 
+    # zoo eval of the scratch run through torch against its export through zoo.runtime.
+    evaluate_models([RUNS / "scratch"], data=data.folder, out=RUNS / "eval-run", plots=False)
+    through_torch = np.load(RUNS / "eval-run" / LOG_PROB)
+    through_runtime = np.load(RUNS / "eval" / "gmm.trn-flight-moon" / LOG_PROB)
+    parity = float(np.abs(through_torch - through_runtime).max())
+    console.print(f"zoo eval of the export against its run: {parity:.2e} nats at most per row")
+
     recipe = load_flight_recipe(FLIGHT)
     flown = load_models([*models, SHIPPED_FIXED])
     settings = FilterSettings()
@@ -178,6 +186,7 @@ def report(data: Dataset, console: Console) -> None:
         "time_to_scratch_nll": learning[best]["met"],
         "filter_cep50_at_most_scratch": cep[tuned] <= cep[scratch_id],
         "filter_cep50_at_most_shipped": cep[tuned] <= cep[PARENT],
+        "export_against_run_within_1e-4": parity <= 1e-4,
     }
     console.print(f"best fine-tune: {best}; targets: {targets}")
     write_json(
@@ -193,6 +202,7 @@ def report(data: Dataset, console: Console) -> None:
             "learning": learning,
             "best_tune": best,
             "eval": scored.summary,
+            "export_against_run_max_abs_nats": parity,
             "flights": {"recipe": str(FLIGHT), "seeds": SEEDS, "rows": rows},
             "targets": targets,
         },

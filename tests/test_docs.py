@@ -35,6 +35,7 @@ SLOW = {
     # page: a piece of each block that takes more than about ten seconds on two cores
     "docs/deployment.md": ["zoo bench gmm.trn-loop"],
     "docs/estimators.md": ["--estimator gsf"],
+    "docs/evaluation.md": ["zoo eval gmm.trn-loop fixed-gaussian.trn-loop --data trn-tiny"],
     "docs/your-own-map.md": ["zoo eval gmm.trn-loop fixed-gaussian.trn-loop"],
 }
 

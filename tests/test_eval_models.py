@@ -81,6 +81,18 @@ def test_two_models_are_compared_row_by_row(built, tmp_path):
     assert written["models"][1]["all"]["difference"] == 0.0
 
 
+def test_the_command_prints_the_comparison_and_writes_json(built, tmp_path, capsys):
+    folders, exported = built
+    models = [str(exported["gmm"].folder), str(exported["fixed-gaussian"].folder)]
+    argv = ["eval", *models, "--data", str(folders["k2"]), "--out", str(tmp_path / "c")]
+    assert run([*argv, "--json", str(tmp_path / "c.json")]) == 0
+    printed = capsys.readouterr().out
+    assert "NLL against gmm.tiny-k2" in printed and "fixed-gaussian.tiny-k2" in printed
+    summary = json.loads((tmp_path / "c.json").read_text())
+    assert [m["model_id"] for m in summary["metrics"]] == ["gmm.tiny-k2", "fixed-gaussian.tiny-k2"]
+    assert summary["comparison"]["reference"] == models[0]
+
+
 def test_the_paired_difference_by_label_and_at_infinity():
     reference = np.array([-1.0, -2.0, -3.0, -np.inf, -1.0, -2.0])
     other = np.array([-2.0, -2.0, -np.inf, -1.0, -3.0, 0.0])

@@ -112,10 +112,10 @@ class Evaluation:
 
     @property
     def summary(self) -> dict[str, Any]:
-        r"""One model's metrics, or several models' with their comparison."""
+        r"""One model's metrics, or several models' (``metrics``) with their ``comparison``."""
         if self.comparison is None:
             return self.metrics[0]
-        return {"models": self.metrics, **self.comparison}
+        return {"metrics": self.metrics, "comparison": self.comparison}
 
 
 def check_fits(scorer: Scorer, dataset: Dataset, name: str) -> None:
@@ -279,11 +279,7 @@ def compare_scorers(
     """
     for name, scorer in zip(names, scorers, strict=True):
         check_fits(scorer, dataset, name)
-    folders = [scorer.model_id for scorer in scorers]
-    folders = [
-        name if folders.count(name) == 1 else f"{name}-{folders[: i + 1].count(name)}"
-        for i, name in enumerate(folders)
-    ]
+    folders = _unique([scorer.model_id for scorer in scorers])
     results, log_probs = [], []
     with claim(folder, "zoo eval"):
         for own, scorer in zip(folders, scorers, strict=True):
@@ -294,6 +290,14 @@ def compare_scorers(
         comparison = {"dataset": dataset.identifier, "split": split, **comparison}
         write_json(folder / COMPARISON, comparison)
     return Evaluation(results, comparison, folder)
+
+
+def _unique(names: Sequence[str]) -> list[str]:
+    r"""The names, numbered where two are the same."""
+    return [
+        name if names.count(name) == 1 else f"{name}-{names[: i + 1].count(name)}"
+        for i, name in enumerate(names)
+    ]
 
 
 def _paired(difference: np.ndarray) -> dict[str, float | int]:
@@ -369,27 +373,25 @@ def comparison_tables(
     metrics: Sequence[Mapping[str, Any]], comparison: Mapping[str, Any]
 ) -> list["Table"]:
     r"""The printed comparison: each model's NLL and its paired difference from the first's,
-    then the differences by the value of each label."""
+    then the differences by the value of each label; models go by their ids."""
     from rich.table import Table
 
-    title = (
-        f"{comparison['dataset']} ({comparison['split']}): NLL against {comparison['reference']}"
-    )
-    overall = Table(title=title)
+    names = _unique([scored["model_id"] for scored in metrics])
+    where = f"{comparison['dataset']} ({comparison['split']})"
+    overall = Table(title=f"{where}: NLL against {names[0]}")
     for column in ("model", "NLL (nats)", "paired difference", "rows at -inf"):
         overall.add_column(column, justify="left" if column == "model" else "right")
-    first = metrics[0]["nll"]
-    overall.add_row(comparison["reference"], _nll(first), "reference", "")
-    for entry, scored in zip(comparison["models"], metrics[1:], strict=True):
+    overall.add_row(names[0], _nll(metrics[0]["nll"]), "reference", "")
+    for name, entry, scored in zip(names[1:], comparison["models"], metrics[1:], strict=True):
         overall.add_row(
-            entry["model"], _nll(scored["nll"]), _signed(entry["all"]), str(entry["infinite_rows"])
+            name, _nll(scored["nll"]), _signed(entry["all"]), str(entry["infinite_rows"])
         )
     tables = [overall]
     for label in comparison["models"][0]["by_label"]:
-        table = Table(title=f"paired difference by {label} (negative: better than the first)")
+        table = Table(title=f"paired difference by {label} (negative: better than {names[0]})")
         table.add_column(label)
-        for entry in comparison["models"]:
-            table.add_column(entry["model"], justify="right")
+        for name in names[1:]:
+            table.add_column(name, justify="right")
         for value in comparison["models"][0]["by_label"][label]:
             table.add_row(
                 value,
