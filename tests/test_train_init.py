@@ -13,6 +13,7 @@ from zoo.cli import run
 from zoo.core.run_folder import exported_run
 from zoo.data import Dataset
 from zoo.errors import InputError
+from zoo.export import export_run
 from zoo.export.parent import load_parent
 from zoo.registry.card import model_card
 from zoo.training.checkpoint import load_model
@@ -173,3 +174,14 @@ def test_a_run_is_a_parent_too(built, tmp_path):
     child = train(folders["k2"], "gmm", out=tmp_path / "child",
                   config=TrainConfig(max_epochs=1), parent=parent, progress=False)  # fmt: skip
     assert np.isfinite(child.best_val_nll)
+
+
+@pytest.mark.slow
+def test_an_export_of_a_fine_tune_names_its_parent_by_no_path(built, tmp_path):
+    folders, exported = built
+    child = train(folders["k2"], "gmm", out=tmp_path / "child", config=TrainConfig(max_epochs=1),
+                  parent=load_parent(exported["gmm"].folder), progress=False)  # fmt: skip
+    manifest = export_run(child.folder, tmp_path / "export").manifest
+    assert manifest["init"]["model"] is None and manifest["init"]["model_id"] == "gmm.tiny-k2"
+    assert manifest["init"]["sha256"] == exported["gmm"].manifest["weights"]["sha256"]
+    assert str(tmp_path) not in json.dumps(manifest)

@@ -81,13 +81,21 @@ def model_entry(
             **_geometry(dataset),
         },
         "run": {"folder": relative_run(run, out), "model_sha256": model_sha256},
-        "init": config.get("init"),
+        "init": _parent(config.get("init")),
         "opset": opset,
         "producer": {
             "aleatoric-zoo": zoo.__version__,
             **{name: _version(name) for name in ("torch", "onnx", "onnxscript", "onnxruntime")},
         },
     }
+
+
+def _parent(init: dict[str, Any] | None) -> dict[str, Any] | None:
+    r"""A fine-tuned run's parent as the manifest keeps it: a registry model by its name, a
+    folder by none of its path (which names a folder of the training machine)."""
+    if init is None:
+        return None
+    return {**init, "model": init["model"] if init["version"] else None}
 
 
 def graph_metadata(entry: dict[str, Any], graph: str) -> dict[str, str]:
