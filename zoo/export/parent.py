@@ -23,8 +23,10 @@ from zoo.core.run_folder import CONFIG
 from zoo.errors import InputError
 from zoo.export.parity import RELATIVE, TOLERANCE
 from zoo.export.test_data import read_test_data
-from zoo.models import DataSpec, DensityModel, family_class
-from zoo.runtime.model import MANIFEST, _folder, _read_manifest
+from zoo.models import DataSpec, family_class
+from zoo.models import DensityModel as TorchModel
+from zoo.runtime import DensityModel
+from zoo.runtime.model import MANIFEST
 from zoo.training.initial import (
     STANDARDISATION_BUFFERS,
     Parent,
@@ -47,8 +49,9 @@ def load_parent(reference: str | Path, registry: str | None = None) -> Parent:
     path = Path(reference)
     if path.is_dir() and (path / CONFIG).is_file() and not (path / MANIFEST).is_file():
         return run_parent(path)
-    folder = _folder(reference, registry)
-    manifest = _read_manifest(folder)
+    # Loading checks every graph and the weights against the manifest's sha256 first.
+    exported = DensityModel.load(reference, registry=registry)
+    folder, manifest = exported.folder, exported.manifest
     family = manifest["family"]
     if family == "ensemble":
         raise InputError(f"--init {reference} is an ensemble: fine-tune one of its members")
@@ -65,7 +68,7 @@ def load_parent(reference: str | Path, registry: str | None = None) -> Parent:
     return Parent(model, record, folded)
 
 
-def _from_graphs(folder: Path, manifest: dict[str, Any]) -> tuple[DensityModel, tuple[str, ...]]:
+def _from_graphs(folder: Path, manifest: dict[str, Any]) -> tuple[TorchModel, tuple[str, ...]]:
     r"""The torch model an export's graphs hold, with its folded batch norms as the identity,
     checked against the log_prob graph's test data; and those batch norms' names."""
     bounds = manifest["bounds"]

@@ -35,6 +35,7 @@ from zoo.core.run_folder import MODEL, load_config
 from zoo.errors import InputError
 from zoo.models import DensityModel
 from zoo.training.checkpoint import load_model
+from zoo.training.input import MemoryRows, StreamedRows
 
 STANDARDISATIONS = ("keep", "refit")
 r"""What a fine-tuning does with the parent's standardisation of conditions and residuals:
@@ -65,7 +66,7 @@ class Parent:
     def initialise(
         self,
         model: DensityModel,
-        rows: Any,
+        rows: MemoryRows | StreamedRows,
         standardisation: str,
         batch: int,
     ) -> None:
@@ -74,9 +75,7 @@ class Parent:
         Arguments:
             model: A model of the parent's family and shape, whose standardisation was fitted
                 to the training rows.
-            rows: The training rows (:class:`zoo.training.input.MemoryRows` or
-                :class:`~zoo.training.input.StreamedRows`), for the moments of folded batch
-                norms.
+            rows: The training rows, for the moments of folded batch norms.
             standardisation: One of :data:`STANDARDISATIONS`.
             batch: Rows per pass over them.
         """
@@ -133,7 +132,7 @@ def identity_batch_norms(model: DensityModel, found: dict[str, torch.Tensor]) ->
 
 @torch.no_grad()
 def _rebuild_batch_norms(
-    model: DensityModel, names: tuple[str, ...], rows: Any, batch: int
+    model: DensityModel, names: tuple[str, ...], rows: MemoryRows | StreamedRows, batch: int
 ) -> None:
     r"""Sets each named batch norm to the identity on the first training rows: running mean
     and variance their input's moments, scale and shift undoing them."""
