@@ -83,7 +83,40 @@ class SimulatorRows:
         return ShardRows(draw.condition, draw.residual, draw.truth)
 
 
-class SurfaceRows:
+class _MatchRows:
+    r"""Rows of a TRN match simulator, labelled by match class and terrain.
+
+    Arguments:
+        simulator: The simulator: ``draw(rng, n)``, its ``condition_shape``, ``geometry``,
+            ``class_names`` and ``terrain_names``.
+        recipe: The recipe, for its splits and bounds.
+    """
+
+    K = 2
+    truth_modes = None
+    condition_names = None
+
+    def __init__(self, simulator: SurfaceSimulator | FlightSurfaces, recipe: Recipe) -> None:
+        self.simulator = simulator
+        self.condition_shape = simulator.condition_shape
+        self.split_rows = dict(recipe.splits)
+        self.bounds = tuple(np.asarray(b, dtype=np.float32) for b in recipe.bounds)
+        self.geometry = simulator.geometry
+        self.label_names = {
+            "match_class": list(simulator.class_names),
+            "terrain": list(simulator.terrain_names),
+        }
+
+    def rows(self, split: str, start: int, stop: int, seed: np.random.SeedSequence) -> ShardRows:
+        r"""Matches ``stop - start`` landmarks from the stream ``seed``."""
+        draw = self.simulator.draw(np.random.default_rng(seed), stop - start)
+        labels = {"match_class": draw.match_class, "terrain": draw.terrain}
+        return ShardRows(
+            draw.condition, draw.residual, labels=labels, label_names=self.label_names
+        )
+
+
+class SurfaceRows(_MatchRows):
     r"""TRN-style similarity surfaces and their peak errors, labelled by match class and terrain.
 
     Arguments:
@@ -93,36 +126,16 @@ class SurfaceRows:
         ValueError: The terrain image is missing, unreadable, too small, non-finite or constant.
     """
 
-    truth_modes = None
-    condition_names = None
-
     def __init__(self, recipe: Recipe) -> None:
         config = TRNConfig.from_mapping(recipe.options)
         config = dataclasses.replace(config, bound=recipe.bounds[1][0])
         image = None
         if config.image is not None:
             image = read_terrain_image(recipe.folder / config.image, config.patch_size)
-        self.simulator = SurfaceSimulator(config, image)
-        self.K = 2
-        self.condition_shape = self.simulator.condition_shape
-        self.split_rows = dict(recipe.splits)
-        self.bounds = tuple(np.asarray(b, dtype=np.float32) for b in recipe.bounds)
-        self.geometry = self.simulator.geometry
-        self.label_names = {
-            "match_class": list(self.simulator.class_names),
-            "terrain": list(self.simulator.terrain_names),
-        }
-
-    def rows(self, split: str, start: int, stop: int, seed: np.random.SeedSequence) -> ShardRows:
-        r"""Simulates ``stop - start`` matches from the stream ``seed``."""
-        draw = self.simulator.draw(np.random.default_rng(seed), stop - start)
-        labels = {"match_class": draw.match_class, "terrain": draw.terrain}
-        return ShardRows(
-            draw.condition, draw.residual, labels=labels, label_names=self.label_names
-        )
+        super().__init__(SurfaceSimulator(config, image), recipe)
 
 
-class FlightRows:
+class FlightRows(_MatchRows):
     r"""Surfaces of a flight's own landmarks on its own map, labelled by match class and
     terrain (:mod:`zoo.trn.flight_surfaces`, where a recipe is shown).
 
@@ -139,30 +152,11 @@ class FlightRows:
         ValueError: The flight has no landmarks.
     """
 
-    truth_modes = None
-    condition_names = None
-
     def __init__(self, recipe: Recipe) -> None:
         options = recipe.options
         flight = load_flight_recipe(recipe.folder / options["flight"]["recipe"])
-        self.simulator = FlightSurfaces(Flight.from_recipe(flight), Offsets(**options["offsets"]))
-        self.K = 2
-        self.condition_shape = self.simulator.condition_shape
-        self.split_rows = dict(recipe.splits)
-        self.bounds = tuple(np.asarray(b, dtype=np.float32) for b in recipe.bounds)
-        self.geometry = self.simulator.geometry
-        self.label_names = {
-            "match_class": list(self.simulator.class_names),
-            "terrain": list(self.simulator.terrain_names),
-        }
-
-    def rows(self, split: str, start: int, stop: int, seed: np.random.SeedSequence) -> ShardRows:
-        r"""Matches ``stop - start`` landmarks from the stream ``seed``."""
-        draw = self.simulator.draw(np.random.default_rng(seed), stop - start)
-        labels = {"match_class": draw.match_class, "terrain": draw.terrain}
-        return ShardRows(
-            draw.condition, draw.residual, labels=labels, label_names=self.label_names
-        )
+        surfaces = FlightSurfaces(Flight.from_recipe(flight), Offsets(**options["offsets"]))
+        super().__init__(surfaces, recipe)
 
 
 def open_source(recipe: Recipe) -> RowSource:
