@@ -17,13 +17,15 @@ from rich.console import Console
 from zoo.core.interrupt import Interrupted, stop_on_signals
 from zoo.errors import InputError
 
+# Help texts give defaults in [brackets], which rich markup would take for tags and drop.
 app = typer.Typer(
     add_completion=False,
     no_args_is_help=True,
     pretty_exceptions_enable=False,
+    rich_markup_mode=None,
     help="Datasets, model families and a torch-free runtime for non-Gaussian error densities.",
 )
-data_app = typer.Typer(no_args_is_help=True, help="Look at built datasets.")
+data_app = typer.Typer(no_args_is_help=True, rich_markup_mode=None, help="Look at built datasets.")
 app.add_typer(data_app, name="data")
 
 console = Console()
