@@ -159,7 +159,7 @@ def test_a_graph_that_differs_fails_the_export(exported, tmp_path, monkeypatch):
     with pytest.raises(ParityError, match="log_prob.onnx does not reproduce"):
         export_run(run_folder, out)
     assert not list(tmp_path.iterdir())  # neither the export nor its partial folder
-    assert run(["export", run_folder, "--onnx", "--out", str(out)]) == 1
+    assert run(["export", str(run_folder), "--onnx", "--out", str(out)]) == 1
 
 
 class _ShiftedChoice(torch.nn.Module):
@@ -212,7 +212,7 @@ def test_reexport_replaces_the_folder(exported, tmp_path, capsys):
     out = tmp_path / "fixed"
     shutil.copytree(exported["fixed-gaussian"].folder, out)
     (out / "stale.txt").write_text("from an earlier export")
-    assert run(["export", run_folder, "--onnx", "--out", str(out)]) == 0
+    assert run(["export", str(run_folder), "--onnx", "--out", str(out)]) == 0
     assert "grid_log_prob" in capsys.readouterr().out
     assert not (out / "stale.txt").exists() and (out / "manifest.json").exists()
 
