@@ -2,6 +2,8 @@
 
 import json
 import shutil
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -10,8 +12,10 @@ from export_cases import CASES, exports
 from zoo.cli import run
 from zoo.core.run_folder import exported_run
 from zoo.errors import InputError
-from zoo.metrics.scoring import COMPARISON, LOG_PROB, paired_comparison
+from zoo.export import export_run
+from zoo.metrics.scoring import COMPARISON, EPISTEMIC, LOG_PROB, paired_comparison
 from zoo.registry import publish
+from zoo.training.ensemble import make_ensemble
 from zoo.training.evaluate import evaluate_run
 from zoo.training.scoring import evaluate_models
 
@@ -47,6 +51,19 @@ def test_an_export_scores_as_its_run(built, case, tmp_path):
     assert from_export["hellinger"]["mean"] == pytest.approx(hellinger, abs=1e-3)
     assert from_export["out_of_range_fraction"] == 0.0
     assert 0 <= from_export["unfamiliar_fraction"] <= 0.2
+
+
+def test_an_export_is_scored_without_torch(built, tmp_path):
+    folders, exported = built
+    script = (
+        "import sys; from zoo.training.scoring import evaluate_models; "
+        f"evaluate_models([{str(exported['gmm'].folder)!r}], data={str(folders['k2'])!r}, "
+        f"out={str(tmp_path / 'e')!r}, plots=False); "
+        "heavy = {'torch', 'onnx', 'safetensors'} & set(sys.modules); "
+        "assert not heavy, heavy"
+    )
+    subprocess.run([sys.executable, "-c", script], check=True)
+    assert (tmp_path / "e" / LOG_PROB).is_file()
 
 
 def test_a_registry_name_scores_without_its_folder(built, tmp_path, monkeypatch):
@@ -127,3 +144,19 @@ def test_bad_input_gets_one_line_and_nothing_written(built, tmp_path, capsys):
     error = capsys.readouterr().err.strip()
     assert code == 2 and len(error.splitlines()) == 1 and "models K = 1" in error
     assert not out.exists()
+
+
+@pytest.mark.slow
+def test_an_exported_ensemble_reports_its_epistemic_score(built, tmp_path):
+    folders, exported = built
+    members = [exported_run(exported[case].folder, exported[case].manifest)
+               for case in ("gmm", "gaussian")]  # fmt: skip
+    ensemble = make_ensemble(members, tmp_path / "run").folder
+    export = export_run(ensemble, tmp_path / "export").folder
+    metrics = evaluate_models([export], data=folders["k2"], out=tmp_path / "e").metrics[0]
+    scores = np.load(tmp_path / "e" / EPISTEMIC)
+    assert scores.shape == (metrics["rows"],) and (scores >= 0).all()
+    assert metrics["epistemic"]["mean"] == pytest.approx(scores.mean())
+    from_run = evaluate_run(ensemble, data=folders["k2"], plots=False)
+    # Another sampler's draws behind the same mutual information.
+    assert metrics["epistemic"]["mean"] == pytest.approx(from_run["epistemic"]["mean"], rel=0.3)

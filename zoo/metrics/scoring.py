@@ -98,7 +98,8 @@ class Scorer(Protocol):
 
 @dataclass(frozen=True)
 class Evaluation:
-    r"""What :func:`evaluate_models` scored and wrote.
+    r"""What :func:`compare_scorers` or :func:`zoo.training.scoring.evaluate_models` scored
+    and wrote.
 
     Arguments:
         metrics: Each model's metrics, in the order given.
@@ -119,6 +120,11 @@ class Evaluation:
 
 
 def check_fits(scorer: Scorer, dataset: Dataset, name: str) -> None:
+    r"""Refuses a model whose residual dimension or condition shape is not the dataset's.
+
+    Raises:
+        InputError: They differ; the line names the model as ``name``.
+    """
     if dataset.K != scorer.K or tuple(dataset.condition_shape) != tuple(scorer.condition_shape):
         raise InputError(
             f"{dataset.identifier} has K = {dataset.K} and conditions "

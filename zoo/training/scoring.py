@@ -56,7 +56,7 @@ def evaluate_models(
     models: Sequence[str | Path],
     data: str | Path | None = None,
     split: str = "test",
-    out: Path | None = None,
+    out: str | Path | None = None,
     root: Path = Path("datasets"),
     registry: str | None = None,
     **options: Any,
@@ -87,6 +87,7 @@ def evaluate_models(
     """
     if not models:
         raise InputError("name a model to score: a run folder, an export folder or a name")
+    out = None if out is None else Path(out)
     scorers = [open_scorer(model, registry) for model in models]
     dataset = Dataset.open(data or _trained_on(models[0], scorers[0]), root=root)
     names = [str(model) for model in models]
