@@ -19,20 +19,20 @@ import onnx
 import torch
 from onnx import numpy_helper
 
-from zoo.core.run_folder import CONFIG
 from zoo.errors import InputError
 from zoo.export.parity import RELATIVE, TOLERANCE
 from zoo.export.test_data import read_test_data
 from zoo.models import DataSpec, family_class
 from zoo.models import DensityModel as TorchModel
 from zoo.runtime import DensityModel
-from zoo.runtime.model import MANIFEST
 from zoo.training.initial import (
     STANDARDISATION_BUFFERS,
     Parent,
+    check_trainable,
     identity_batch_norms,
     run_parent,
 )
+from zoo.training.scoring import is_run_folder
 
 
 def load_parent(reference: str | Path, registry: str | None = None) -> Parent:
@@ -47,7 +47,7 @@ def load_parent(reference: str | Path, registry: str | None = None) -> Parent:
             graphs' weights do not reproduce its test data.
     """
     path = Path(reference)
-    if path.is_dir() and (path / CONFIG).is_file() and not (path / MANIFEST).is_file():
+    if is_run_folder(path):
         return run_parent(path)
     # Loading checks every graph and the weights against the manifest's sha256 first.
     exported = DensityModel.load(reference, registry=registry)
@@ -55,8 +55,7 @@ def load_parent(reference: str | Path, registry: str | None = None) -> Parent:
     family = manifest["family"]
     if family == "ensemble":
         raise InputError(f"--init {reference} is an ensemble: fine-tune one of its members")
-    if not family_class(family).trainable:
-        raise InputError(f"--init {reference} is fitted, not trained: train the {family} anew")
+    check_trainable(family_class(family), reference)
     model, folded = _from_graphs(folder, manifest)
     record = {
         "model": str(reference),
@@ -85,12 +84,13 @@ def _from_graphs(folder: Path, manifest: dict[str, Any]) -> tuple[TorchModel, tu
         raise InputError(f"{folder}: cannot build its {family} model: {error}") from None
     wanted = model.state_dict()
     found: dict[str, torch.Tensor] = {}
-    for graph in manifest["graphs"].values():
-        proto = onnx.load(str(folder / graph["file"]), load_external_data=True)
-        for initializer in proto.graph.initializer:
-            key = initializer.name.removeprefix("model.")
-            if key in wanted and key not in found:
-                found[key] = torch.from_numpy(numpy_helper.to_array(initializer).copy())
+    # The log_prob graph holds every weight the density uses, and its test data check them.
+    graph = manifest["graphs"]["log_prob"]
+    proto = onnx.load(str(folder / graph["file"]), load_external_data=True)
+    for initializer in proto.graph.initializer:
+        key = initializer.name.removeprefix("model.")
+        if key in wanted:
+            found[key] = torch.from_numpy(numpy_helper.to_array(initializer).copy())
     folded = identity_batch_norms(model, found)
     # A standardisation the family does not use (the discretized family's residual one) is in
     # no graph; its initial value is kept, and the test data below show it unused.
@@ -103,7 +103,7 @@ def _from_graphs(folder: Path, manifest: dict[str, Any]) -> tuple[TorchModel, tu
         )
     model.load_state_dict(found)
     model.eval()
-    inputs, outputs = read_test_data(folder / manifest["graphs"]["log_prob"]["test_data"])
+    inputs, outputs = read_test_data(folder / graph["test_data"])
     with torch.no_grad():
         got = model.log_prob(
             torch.from_numpy(inputs["condition"].copy()),

@@ -18,6 +18,7 @@ __all__ = [
     "STANDARDISATIONS",
     "STANDARDISATION_BUFFERS",
     "Parent",
+    "check_trainable",
     "identity_batch_norms",
     "run_parent",
 ]
@@ -79,14 +80,23 @@ class Parent:
             standardisation: One of :data:`STANDARDISATIONS`.
             batch: Rows per pass over them.
         """
-        fitted = {key: value.clone() for key, value in model.state_dict().items()}
+        state = model.state_dict()
+        fitted = {key: state[key].clone() for key in STANDARDISATION_BUFFERS}
         model.load_state_dict(self.model.state_dict())
         if standardisation == "refit":
-            model.load_state_dict(
-                {key: fitted[key] for key in STANDARDISATION_BUFFERS}, strict=False
-            )
+            model.load_state_dict(fitted, strict=False)
         if self.folded:
             _rebuild_batch_norms(model, self.folded, rows, batch)
+
+
+def check_trainable(family: type[DensityModel], init: str | Path) -> None:
+    r"""Refuses to fine-tune a family that is fitted in closed form, not trained.
+
+    Raises:
+        InputError: The family is not trainable (the fixed Gaussian).
+    """
+    if not family.trainable:
+        raise InputError(f"--init {init} is fitted, not trained: train the {family.family} anew")
 
 
 def run_parent(run: Path) -> Parent:

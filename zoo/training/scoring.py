@@ -5,7 +5,7 @@ A run is scored through torch (:class:`zoo.training.evaluate.RunScorer`), import
 run: scoring exports and registry names loads no torch library.
 """
 
-__all__ = ["evaluate_models", "open_scorer"]
+__all__ = ["evaluate_models", "is_run_folder", "open_scorer"]
 
 from collections.abc import Sequence
 from pathlib import Path
@@ -21,7 +21,9 @@ from zoo.runtime.model import MANIFEST
 from zoo.runtime.scoring import ExportScorer
 
 
-def _is_run(path: Path) -> bool:
+def is_run_folder(path: Path) -> bool:
+    r"""Whether ``path`` is a folder written by ``zoo train`` (a configuration and no export
+    manifest), rather than an export folder or a registry name."""
     return path.is_dir() and (path / CONFIG).is_file() and not (path / MANIFEST).is_file()
 
 
@@ -37,7 +39,7 @@ def open_scorer(model: str | Path, registry: str | None = None) -> Scorer:
         InputError: The folder is neither a run nor an export, or the name is unknown.
     """
     path = Path(model)
-    if _is_run(path):
+    if is_run_folder(path):
         from zoo.training.evaluate import RunScorer
 
         return RunScorer(path)
@@ -99,7 +101,7 @@ def evaluate_models(
     scorer = scorers[0]
     if out is not None:
         folder = out
-    elif _is_run(Path(models[0])):
+    elif is_run_folder(Path(models[0])):
         folder = Path(models[0])
     else:
         folder = Path("evals") / f"{scorer.model_id}.{dataset.identifier}.{split}"

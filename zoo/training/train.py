@@ -38,7 +38,7 @@ from zoo.errors import InputError
 from zoo.models import DataSpec, DensityModel, family_class
 from zoo.models.base import block_rows
 from zoo.training.checkpoint import load_state, save_model, save_state
-from zoo.training.initial import STANDARDISATIONS, Parent
+from zoo.training.initial import STANDARDISATIONS, Parent, check_trainable
 from zoo.training.input import MemoryRows, StreamedRows, split_bytes, split_files
 
 Rows = MemoryRows | StreamedRows
@@ -359,8 +359,7 @@ def _check_parent(
             f"--init {init} is a {parent.record['family']} model, not {family}: fine-tune it "
             f"with --family {parent.record['family']}"
         )
-    if not parent.model.trainable:
-        raise InputError(f"--init {init} is fitted, not trained: train the {family} anew")
+    check_trainable(type(parent.model), init)
     own = parent.model.hyperparameters()
     for key, value in hyperparameters.items():
         if own.get(key) != value:
